@@ -1,0 +1,138 @@
+"""Shipping board: ESP32-S3 (DevKitC-1 style), flashed as `board.py`.
+
+Implements docs/board-interface.md with the MicroPython esp32 port: machine.PWM on a
+DRV8833-style H-bridge, machine.Encoder (a PCNT unit) on the motor encoder, the HX711
+driver on two pins, a pulled-up push button and one WS2812 status LED.
+"""
+
+import time
+
+import machine
+import neopixel
+from drivers.hx711 import HX711
+from machine import PWM, Encoder, Pin
+from micropython import const
+
+# GPIO numbers. Avoided: strapping pins 0/3/45/46, USB 19/20, flash and octal PSRAM 26..37.
+# Swap MOTOR_IN1/MOTOR_IN2 if positive duty extends instead of retracting, and ENC_A/ENC_B
+# if the count runs backwards (it must grow while retracting).
+MOTOR_IN1 = const(4)  # H-bridge input 1: PWM here drives the motor towards retraction
+MOTOR_IN2 = const(5)  # H-bridge input 2
+ENC_A = const(6)  # encoder channel A
+ENC_B = const(7)  # encoder channel B
+HX_DOUT = const(15)  # HX711 DOUT
+HX_SCK = const(16)  # HX711 PD_SCK
+BUTTON = const(17)  # push button to GND, internal pull-up: low while held
+LED = const(48)  # on-board WS2812 (GPIO48 on DevKitC-1 v1.0, GPIO38 on v1.1)
+
+_PWM_HZ = const(20_000)  # above hearing; the ESP32 LEDC still gives ~11 bit at 20 kHz
+_ENC_PCNT = const(0)  # PCNT unit (the S3 has four)
+_ENC_FILTER_NS = const(1000)  # glitch filter; edges are >= ~150 us apart at full speed
+_DUTY_MAX = const(1000)
+_U16 = const(65535)
+_SLEEP_MS_FROM = const(2000)  # waits at least this long yield to FreeRTOS via sleep_ms
+
+# Status LED colours (R, G, B), kept dim; unknown states show white.
+_COLOURS = {
+    "off": (0, 0, 0),
+    "boot": (12, 12, 12),
+    "emg": (0, 24, 0),
+    "button": (0, 0, 32),
+    "host": (16, 0, 24),
+    "safe": (24, 10, 0),
+    "fault": (40, 0, 0),
+}
+_UNKNOWN = (24, 24, 24)
+
+
+class Board:
+    PROFILE = "esp32s3"
+    ROOT = "/"
+
+    # Tendon travel per count: 12 CPR magnetic encoder (both edges of both channels, i.e.
+    # 4x decoding of 3 pulses per motor turn) x 210:1 micro metal gearmotor = 2520 counts per
+    # output turn; the output drives a 10 mm diameter spool, pi * 10 = 31.42 mm of tendon per
+    # turn, so 2520 / 31.42 = 80.2 counts/mm (Pololu's "210:1" is really 209.8:1, 0.1 % off;
+    # calibrate against a ruler if it matters).
+    COUNTS_PER_MM = 80.2
+
+    # Microseconds, wrapping with period 2**30 exactly as the core expects.
+    ticks_us = staticmethod(time.ticks_us)
+
+    def __init__(self) -> None:
+        # Motor off (coast) before anything else can fail.
+        self._in1 = PWM(Pin(MOTOR_IN1, Pin.OUT, value=0), freq=_PWM_HZ, duty_u16=0)
+        self._in2 = PWM(Pin(MOTOR_IN2, Pin.OUT, value=0), freq=_PWM_HZ, duty_u16=0)
+        # machine.Encoder wraps an esp32.PCNT unit: hardware 4x quadrature decoding, and
+        # its IRQ extends the 16-bit counter on overflow, so value() is a full signed int.
+        self._enc = Encoder(
+            _ENC_PCNT,
+            Pin(ENC_A, Pin.IN, Pin.PULL_UP),
+            Pin(ENC_B, Pin.IN, Pin.PULL_UP),
+            phases=4,
+            filter_ns=_ENC_FILTER_NS,
+        )
+        # Each SCK pulse runs with IRQs off so it cannot stretch past 60 us (see the driver).
+        self.loadcell = HX711(
+            Pin(HX_DOUT, Pin.IN),
+            Pin(HX_SCK, Pin.OUT, value=0),
+            128,
+            (machine.disable_irq, machine.enable_irq),
+        )
+        self._button = Pin(BUTTON, Pin.IN, Pin.PULL_UP)
+        self._np = neopixel.NeoPixel(Pin(LED, Pin.OUT), 1)
+        self._led = ""
+        self.led("boot")
+
+    def sleep_until(self, t: int) -> None:
+        # On the esp32 port sleep_us busy-waits but runs scheduled callbacks (BLE, pin IRQs)
+        # while doing so; sleep_ms also lets other FreeRTOS tasks run. Neither passes t.
+        d = time.ticks_diff(t, time.ticks_us())
+        if d >= _SLEEP_MS_FROM:
+            time.sleep_ms(d // 1000 - 1)
+            d = time.ticks_diff(t, time.ticks_us())
+        if d > 0:
+            time.sleep_us(d)
+
+    def motor(self, duty: int) -> None:
+        # DRV8833 style: PWM on one input, the other low (fast decay); both low = coast.
+        if duty > 0:
+            if duty > _DUTY_MAX:
+                duty = _DUTY_MAX
+            self._in2.duty_u16(0)
+            self._in1.duty_u16(duty * _U16 // _DUTY_MAX)
+        elif duty < 0:
+            if duty < -_DUTY_MAX:
+                duty = -_DUTY_MAX
+            self._in1.duty_u16(0)
+            self._in2.duty_u16(-duty * _U16 // _DUTY_MAX)
+        else:
+            self._in1.duty_u16(0)
+            self._in2.duty_u16(0)
+
+    def encoder(self) -> int:
+        return self._enc.value()
+
+    def button(self) -> bool:
+        return not self._button.value()  # raw level, active low; no debouncing here
+
+    def led(self, state: str) -> None:
+        if state == self._led:
+            return
+        self._led = state
+        self._np[0] = _COLOURS.get(state, _UNKNOWN)
+        self._np.write()
+
+    def myo_start(self, mode: int, handler) -> None:
+        raise NotImplementedError(
+            "esp32s3 board: the BLE central for the Myo armband is a later issue; "
+            "no EMG source on this board yet"
+        )
+
+    def telemetry(self, rec: bytes) -> None:
+        # No host link on this board yet (a later issue adds one); records are dropped,
+        # which the interface allows.
+        pass
+
+    def console(self, line: str) -> None:
+        print(line)

@@ -1,0 +1,317 @@
+"""The device application: wiring and the fixed-rate control loop.
+
+Every control period (default 100 Hz):
+  1. decode the EMG payloads the BLE IRQ queued, run features -> intent per frame;
+  2. read the load cell when a conversion is ready, read the encoder;
+  3. the mode turns intent, button or host target into a tendon target;
+  4. safety observes everything and vetoes: in the safe state the tendon is released
+     (never retracted) for at most `release_ms`, then the motor is off;
+  5. PID -> motor duty.
+The loop never dies on an exception: it records it, goes safe and carries on.
+"""
+import gc
+from array import array
+
+from micropython import const
+
+from core import config, faults, intent, modelpkg, myo, status, ticks
+from core.features import RawEnvelope
+from core.log import EventLog
+from core.ringbuf import SLOT, PayloadRing
+from core.safety import Safety
+from core.telemetry import Telemetry
+from core.tendon import Tendon
+
+MODE_EMG = const(0)
+MODE_BUTTON = const(1)
+MODE_HOST = const(2)
+MODES = {"emg": MODE_EMG, "button": MODE_BUTTON, "host": MODE_HOST}
+LED_FOR_MODE = (status.EMG, status.BUTTON, status.HOST)
+
+GC_EVERY = const(100)  # control periods between collections: short, bounded pauses
+
+
+class App:
+    def __init__(self, board, cfg=None):
+        self.board = board
+        if cfg is None:
+            cfg, cfg_error = config.load(board.ROOT)
+        else:
+            cfg_error = None
+        self.cfg = cfg
+        self.log = EventLog(board, cfg["log_max_bytes"])
+        self.info = 0  # non-safety faults seen (sticky, for telemetry)
+        if cfg_error:
+            self._note(faults.CONFIG, cfg_error)
+        self.period = 1000000 // cfg["control_hz"]
+        self.safety = Safety(cfg)
+        self.tendon = Tendon(
+            board.COUNTS_PER_MM, cfg["stroke_mm"], cfg["control_hz"],
+            cfg["kp"], cfg["ki"], cfg["kd"],
+        )
+        self.ring = PayloadRing(64)
+        self._slot = bytearray(SLOT)
+        self._s1 = array("l", [0] * myo.CHANNELS)
+        self._s2 = array("l", [0] * myo.CHANNELS)
+        self.emg_mode = cfg["emg_mode"]
+        self.envelope = RawEnvelope(cfg["envelope_window"]) if self.emg_mode == myo.EMG_RAW else None
+        self.bad_payloads = 0
+        self.frames = 0
+        self._last_frame = None
+        self.intent = None
+        self.model = None
+        self._load_model()
+        self.mode = MODES.get(cfg["mode"], MODE_BUTTON)
+        if self.mode == MODE_EMG and self.intent is None:
+            self.mode = MODE_BUTTON
+        self.tel = Telemetry()
+        self.duty = 0
+        self.armed = False
+        self.override = False  # button held in EMG mode
+        self.host_fraction = 0.0
+        self._button = False
+        self._button_raw = False
+        self._x_prev = 0.0
+        self._safe_since = None
+        self._active_prev = 0
+        self._tare = []
+        self.offset = 0
+        self.counts_per_n = cfg["loadcell_counts_per_n"]
+        self.heap_peak = 0
+        self.steps = 0
+        self.overruns = 0
+        self.started = False
+
+    # setup -------------------------------------------------------------------------
+
+    def _note(self, code, text):
+        self.info |= code
+        self.log.event("W", faults.name(code), text)
+
+    def _load_model(self):
+        try:
+            score, manifest = modelpkg.load(self.board.ROOT, self.emg_mode)
+            cfg = self.cfg
+            l_open = manifest.get("l_open", cfg["l_open"])
+            l_close = manifest.get("l_close", cfg["l_close"])
+            window_s = manifest.get("median_window_s", cfg["median_window_s"])
+            window = intent.window_frames(window_s, 50)
+            clf = intent.Classifier(score, manifest["open_index"])
+            self.intent = intent.Intent(clf, window, l_open, l_close)
+            self.model = manifest.get("model_id", "?")
+            self.log.event("I", "MODEL", "loaded %s L_O=%d L_C=%d window=%d" % (
+                self.model, l_open, l_close, window))
+        except Exception as e:  # ModelError, or a manifest with wrong types
+            self.intent = None
+            self._note(faults.MODEL, "model refused: %s; button only" % e)
+
+    def start(self):
+        self.board.motor(0)
+        self.board.led(status.BOOT)
+        self.tendon.zero_here(self.board.encoder())
+        try:
+            self.board.myo_start(self.emg_mode, self._on_notify)
+        except Exception as e:
+            self.log.event("E", "MYO", "EMG link not started: %r" % (e,))
+        self.log.event("I", "BOOT", "mode=%d emg_mode=%d stroke=%s" % (
+            self.mode, self.emg_mode, self.cfg["stroke_mm"]))
+
+    # IRQ context: copy bytes, nothing else ------------------------------------------
+
+    def _on_notify(self, char, data):
+        self.ring.put(char, data, self.board.ticks_us())
+
+    # control task --------------------------------------------------------------------
+
+    def _drain(self):
+        ring = self.ring
+        slot = self._slot
+        if ring.dropped:
+            self._note(faults.RING_OVERFLOW, "%d payloads dropped" % ring.dropped)
+            ring.dropped = 0
+        while True:
+            got = ring.get(slot)
+            if got is None:
+                return
+            n, char, t = got
+            if self.envelope is not None:
+                err = myo.decode_raw(slot, n, self._s1, self._s2)
+                if not err:
+                    if self.envelope.push(self._s1):
+                        self._frame(self.envelope.frame, t)
+                    if self.envelope.push(self._s2):
+                        self._frame(self.envelope.frame, t)
+            else:
+                err = myo.decode_filtered(slot, n, self._s1)
+                if not err:
+                    self._frame(self._s1, t)
+            if err:
+                self.bad_payloads += 1
+                self._note(faults.BAD_PAYLOAD, "char %d: %d bytes (%s), dropped" % (
+                    char, n, "truncated" if err == myo.TRUNCATED else "oversize"))
+            else:
+                self._last_frame = t
+
+    def _frame(self, features, t):
+        self.frames += 1
+        it = self.intent
+        if it is not None:
+            it.step(features)
+            p, p2, cmd = it.p_open, it.p_open2, it.command
+        else:
+            p = p2 = cmd = 0
+        rec = self.tel.pack(
+            t, self.frames, p, p2, cmd, self.mode, self.safety.active | self.info,
+            self.tendon.x, self.safety.force, self.duty,
+        )
+        self.board.telemetry(rec)
+
+    def _read_loadcell(self, now):
+        cell = self.board.loadcell
+        if not cell.ready():
+            return
+        raw = cell.read()
+        if len(self._tare) < self.cfg["tare_samples"]:
+            if isinstance(raw, int):
+                self._tare.append(raw)
+                if len(self._tare) == self.cfg["tare_samples"]:
+                    self.offset = sum(self._tare) // len(self._tare)
+                    self.log.event("I", "TARE", "offset=%d" % self.offset)
+            return
+        self.safety.loadcell_sample(raw, now, self.offset, self.counts_per_n)
+
+    def _read_button(self):
+        raw = bool(self.board.button())
+        if raw == self._button_raw:  # two equal reads a period apart: debounced
+            self._button = raw
+        self._button_raw = raw
+        return self._button
+
+    def _target(self, button):
+        """Tendon target (share of stroke) the mode asks for, before safety."""
+        if self.mode == MODE_BUTTON:
+            return 1.0 if button else 0.0
+        if self.mode == MODE_HOST:
+            return self.host_fraction
+        if button:
+            self.override = True
+            return 1.0
+        if self.override:  # released: tendon goes at once; EMG must say CLOSE first
+            if self.intent.command == intent.CLOSE:
+                self.override = False
+            return 0.0
+        return 1.0 if self.intent.command == intent.OPEN else 0.0
+
+    def _allows(self, button, target):
+        """After a fault, resume only once the user's intent no longer asks to open."""
+        if self.mode == MODE_BUTTON:
+            return not button
+        if self.mode == MODE_HOST:
+            return target == 0.0
+        return self.intent.filter.full() and self.intent.command == intent.CLOSE and not button
+
+    def step(self, now):
+        self._drain()
+        self._read_loadcell(now)
+        x = self.tendon.measure(self.board.encoder())
+        speed = (x - self._x_prev) * self.cfg["control_hz"]
+        self._x_prev = x
+        button = self._read_button()
+        target = self._target(button)
+        emg_age = None if self._last_frame is None else ticks.diff(now, self._last_frame)
+        emg_needed = self.mode == MODE_EMG and not button
+        active = self.safety.check(
+            now, self.duty, speed, self.tendon.target - x, emg_age, emg_needed)
+        self._faults_changed(active, now)
+        if self.safety.safe():
+            self.armed = False
+            self.duty = self._release(now)
+        else:
+            if not self.armed:
+                self.armed = self._allows(button, target)
+                if self.armed:
+                    self.log.event("I", "ARMED", "resuming mode %d" % self.mode)
+            self.tendon.set_fraction(target if self.armed else 0.0)
+            self.duty = self.tendon.step(self.safety.max_duty())
+        self.board.motor(self.duty)
+
+    def _release(self, now):
+        """Safe state: extend towards home for at most release_ms, then motor off."""
+        self.tendon.set_fraction(0.0)
+        if ticks.diff(now, self._safe_since) > self.cfg["release_ms"] * 1000:
+            self.tendon.pid.reset(self.tendon.x)
+            return 0
+        duty = self.tendon.step(0)
+        return duty if duty < 0 else 0
+
+    def _faults_changed(self, active, now):
+        prev = self._active_prev
+        if active == prev:
+            return
+        for bit, label in faults.NAMES:
+            if active & bit and not prev & bit:
+                self.log.event("E", "FAULT", label, now)
+            elif prev & bit and not active & bit:
+                self.log.event("I", "CLEAR", label, now)
+        if active & faults.SAFE_MASK and not prev & faults.SAFE_MASK:
+            self._safe_since = now
+            self.board.led(status.SAFE)
+            if self.intent is not None:
+                self.intent.reset()
+        elif prev & faults.SAFE_MASK and not active & faults.SAFE_MASK:
+            self.board.led(LED_FOR_MODE[self.mode])
+        self._active_prev = active
+
+    def fail(self, e, now):
+        """An exception escaped a step: record it, go safe, keep running."""
+        self.safety.exception(now)
+        self.log.event("E", "EXCEPTION", repr(e), now)
+        try:
+            self._faults_changed(self.safety.active, now)
+            self.duty = self._release(now)
+        except Exception:
+            self.duty = 0
+        self.board.motor(self.duty)
+
+    def housekeeping(self):
+        gc.collect()
+        used = gc.mem_alloc() if hasattr(gc, "mem_alloc") else 0  # CPython: no such figure
+        if used > self.heap_peak:
+            self.heap_peak = used
+
+    def run(self, until=None):
+        """The scheduler: control steps at a fixed rate on the board's clock."""
+        board = self.board
+        if not self.started:
+            self.start()
+            self.started = True
+        self.housekeeping()
+        nxt = board.ticks_us()
+        try:
+            while until is None or self.steps < until:
+                now = board.ticks_us()
+                late = ticks.diff(now, nxt)
+                if late >= 0:
+                    if late >= self.period:  # missed a period: count it, do not catch up
+                        self.overruns += 1
+                        self.info |= faults.OVERRUN
+                        nxt = now
+                    try:
+                        self.step(now)
+                    except Exception as e:
+                        self.fail(e, now)
+                    self.steps += 1
+                    if self.steps % GC_EVERY == 0:
+                        self.housekeeping()
+                    nxt = ticks.add(nxt, self.period)
+                board.sleep_until(nxt)
+        except BaseException:  # power-off, Ctrl-C: leave the motor off
+            board.motor(0)
+            raise
+        finally:
+            self.log.event("I", "STOP", "steps=%d frames=%d heap_peak=%d bad=%d overruns=%d" % (
+                self.steps, self.frames, self.heap_peak, self.bad_payloads, self.overruns))
+
+
+def run(board):
+    App(board).run()

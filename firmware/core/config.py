@@ -1,0 +1,79 @@
+"""Device configuration: defaults, overridden by the model package, then by config.json.
+
+config.json is written at calibration/setup (stroke, load cell scale, clinician
+overrides). A missing file means defaults; an unreadable one means defaults plus a
+CONFIG fault, never a crash.
+"""
+import json
+
+DEFAULTS = {
+    "mode": "emg",  # "emg" | "button" | "host"
+    "emg_mode": 0x03,  # Myo EMG mode: 0x01 (50 Hz envelope) or 0x03 (200 Hz raw)
+    "envelope_window": 40,  # raw samples per envelope in mode 0x03
+    "median_window_s": 0.5,
+    "l_open": 600,  # permille
+    "l_close": 600,
+    "control_hz": 100,
+    "stroke_mm": 20.0,
+    "kp": 300.0,  # permille per mm
+    "ki": 600.0,  # permille per mm s
+    "kd": 4.0,  # permille per mm/s
+    "force_soft_n": 60.0,
+    "force_hard_n": 75.0,
+    "force_min_n": -15.0,  # a tension load cell reading below this is broken
+    "loadcell_counts_per_n": 4194.3,
+    "loadcell_timeout_ms": 60,
+    "tare_samples": 8,
+    "emg_timeout_ms": 100,
+    "emg_settle_ms": 500,
+    "stall_ms": 300,
+    "stall_duty": 400,
+    "stall_speed_mm_s": 0.5,
+    "stall_error_mm": 1.0,
+    "fault_clear_ms": 500,
+    "release_ms": 2500,
+    "log_max_bytes": 65536,
+}
+
+CONFIG_FILE = "config.json"
+
+
+def load(root, overrides=None):
+    """Returns (cfg, error). error is None or a short text for the event log."""
+    cfg = dict(DEFAULTS)
+    if overrides:
+        _merge(cfg, overrides)
+    error = None
+    try:
+        with open(_join(root, CONFIG_FILE)) as f:
+            data = json.load(f)
+        if not isinstance(data, dict):
+            raise ValueError("not an object")
+        error = _merge(cfg, data)
+    except OSError:
+        pass  # no config written yet: defaults
+    except Exception as e:  # corrupt JSON: keep defaults, report
+        error = "config.json unreadable: %s" % e
+    return cfg, error
+
+
+def _merge(cfg, data):
+    bad = []
+    for k, v in data.items():
+        if k not in DEFAULTS:
+            bad.append(k)
+            continue
+        want = type(DEFAULTS[k])
+        if want is float and isinstance(v, int):
+            v = float(v)
+        if type(v) is not want:
+            bad.append(k)
+            continue
+        cfg[k] = v
+    return ("config keys ignored: " + ",".join(bad)) if bad else None
+
+
+def _join(root, name):
+    if root in ("", "."):
+        return name
+    return root.rstrip("/") + "/" + name

@@ -1,0 +1,31 @@
+"""Telemetry record, one per EMG frame, packed into a preallocated buffer.
+
+    u32 t_us (device ticks)   u32 frame      u16 p_open (permille)
+    u16 p_open2 (2x median)   u8 command     u8 mode     u16 faults
+    i16 x (0.01 mm)           i16 force (0.1 N)          i16 duty
+"""
+import struct
+
+FORMAT = "<IIHHBBHhhh"
+SIZE = struct.calcsize(FORMAT)
+
+
+class Telemetry:
+    def __init__(self):
+        self.buf = bytearray(SIZE)
+
+    def pack(self, t, frame, p_open, p_open2, command, mode, active, x_mm, force_n, duty):
+        struct.pack_into(
+            FORMAT, self.buf, 0, t, frame, p_open, p_open2, command, mode, active,
+            _i16(x_mm * 100), _i16(force_n * 10), duty,
+        )
+        return self.buf
+
+
+def unpack(rec):
+    return struct.unpack(FORMAT, rec)
+
+
+def _i16(v):
+    v = int(v)
+    return -32768 if v < -32768 else (32767 if v > 32767 else v)

@@ -1,0 +1,61 @@
+"""EMG sources for the emulated armband: replay of recordings at their native rate.
+
+A source yields Myo notifications (time, characteristic index, payload bytes) exactly as
+the armband would send them in its EMG mode: mode 0x03 packs two consecutive 200 Hz
+samples per notification, round robin over the four EMG characteristics; mode 0x01 sends
+one 17-byte envelope frame per notification at 50 Hz.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+
+from host.firmware import use_firmware
+
+use_firmware()
+from core import myo  # noqa: E402  (the firmware's own encoder/decoder)
+
+
+class Replay:
+    """Replays `emg` (n x 8) recorded in `emg_mode` at `rate_hz`, starting at `t0_us`."""
+
+    def __init__(self, emg: np.ndarray, rate_hz: float, emg_mode: int, t0_us: int = 0):
+        emg = np.asarray(emg)
+        if emg.ndim != 2 or emg.shape[1] != myo.CHANNELS:
+            raise ValueError(f"EMG must be n x 8, got {emg.shape}")
+        if emg_mode not in (myo.EMG_RAW, myo.EMG_FILTERED):
+            raise ValueError(f"unknown EMG mode {emg_mode:#x}")
+        self.emg = emg.astype(int)
+        self.rate_hz = float(rate_hz)
+        self.emg_mode = emg_mode
+        self.t0_us = int(t0_us)
+        self._it = self._notifications()
+        self._next: tuple[int, int, bytes] | None = next(self._it, None)
+
+    def sample_time_us(self, i: int) -> int:
+        return self.t0_us + round(i * 1e6 / self.rate_hz)
+
+    @property
+    def duration_us(self) -> int:
+        return self.sample_time_us(len(self.emg))
+
+    def _notifications(self) -> Iterator[tuple[int, int, bytes]]:
+        rows = self.emg.tolist()
+        if self.emg_mode == myo.EMG_RAW:
+            for k in range(len(rows) // 2):
+                i = 2 * k
+                yield (self.sample_time_us(i + 1), k % 4,
+                       bytes(myo.encode_raw(rows[i], rows[i + 1])))
+        else:
+            for i, row in enumerate(rows):
+                yield self.sample_time_us(i), 0, bytes(myo.encode_filtered(row))
+
+    def due(self, t_us: int) -> list[tuple[int, int, bytes]]:
+        """Every notification sent at or before t_us not yet taken."""
+        out = []
+        while self._next is not None and self._next[0] <= t_us:
+            out.append(self._next)
+            self._next = next(self._it, None)
+        return out

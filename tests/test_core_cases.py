@@ -1,0 +1,24 @@
+"""Firmware core modules: every case under CPython, then the same files under MicroPython."""
+
+import pytest
+
+from tests.mpcases import MICROPYTHON, cases, run_case, run_micropython
+
+MODULES = ["myo_cases", "intent_cases", "control_cases", "app_cases"]
+PAIRS = [(m, n) for m in MODULES for n in cases(m)]
+
+
+@pytest.mark.parametrize(("module", "name"), PAIRS)
+def test_cpython(module: str, name: str, tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("ORTHO_TMP", str(tmp_path))
+    run_case(module, name)
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_micropython(module: str, tmp_path) -> None:
+    assert MICROPYTHON.exists(), f"no MicroPython unix port at {MICROPYTHON}"
+    proc = run_micropython(module, tmp_path)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out
+    for name in cases(module):
+        assert f"PASS {name}" in proc.stdout, out
