@@ -21,7 +21,7 @@ from core import myo  # noqa: E402  (the firmware's own encoder/decoder)
 class Replay:
     """Replays `emg` (n x 8) recorded in `emg_mode` at `rate_hz`, starting at `t0_us`."""
 
-    def __init__(self, emg: np.ndarray, rate_hz: float, emg_mode: int, t0_us: int = 0):
+    def __init__(self, emg: np.ndarray, rate_hz: float, emg_mode: int):
         emg = np.asarray(emg)
         if emg.ndim != 2 or emg.shape[1] != myo.CHANNELS:
             raise ValueError(f"EMG must be n x 8, got {emg.shape}")
@@ -30,11 +30,21 @@ class Replay:
         self.emg = emg.astype(int)
         self.rate_hz = float(rate_hz)
         self.emg_mode = emg_mode
+        self.t0_us: int | None = None
+        self._next: tuple[int, int, bytes] | None = None
+
+    def start(self, t0_us: int, requested_mode: int) -> None:
+        """The armband starts streaming at t0_us in the mode the firmware asked for."""
+        if requested_mode != self.emg_mode:
+            raise ValueError(f"recording is EMG mode {self.emg_mode:#x}, firmware asked for "
+                             f"{requested_mode:#x}: a replay cannot change modes")
         self.t0_us = int(t0_us)
         self._it = self._notifications()
-        self._next: tuple[int, int, bytes] | None = next(self._it, None)
+        self._next = next(self._it, None)
 
     def sample_time_us(self, i: int) -> int:
+        if self.t0_us is None:
+            raise RuntimeError("replay not started")
         return self.t0_us + round(i * 1e6 / self.rate_hz)
 
     @property

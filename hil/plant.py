@@ -31,7 +31,8 @@ scaled by a backdrive efficiency eta_b,
 
     L(v < 0) = eta_b * max(0, F_t - F_bd)          F_bd = 40 N, eta_b = 0.5
 
-and at rest the gearbox sticks (Karnopp stiction) unless F_stall*u > F_t (the motor
+and at rest the gearbox sticks (Karnopp stiction: a spool slowing through |v| < 0.02 mm/s
+stops) unless F_stall*u > F_t (the motor
 wins, retracts) or F_stall*u < eta_b*max(0, F_t - F_bd) (extends, driven by the motor
 and/or back-driven by the hand). Consequences: with u = 0 the spool holds any tension
 up to 40 N without creep; above it, it back-drives slowly against the rotor's braking
@@ -70,9 +71,10 @@ stretch speed v_c, scaled by the Modified-Ashworth-like `spasticity` MAS in 0..4
 The hand has no mass: F_t = F_s(y) + F_d(ydot), solved for ydot (F_d is monotonic and
 piecewise linear) and integrated implicitly in y, within the constraints
 y_min <= y <= hand_max_mm (30 mm, anatomical full extension), y_min = 0 or the width
-of a grasped object. Free equilibrium (F_t = 0): y_free = max(0, -F_s(0) / k_h): without
-effort the hand rests closed at y = 0 with F_tone pressing it there. A slack hand
-closing onto the tendon is stopped at y = x for that substep (no spurious spike).
+of a grasped object. Free equilibrium (slack tendon, F_t = F_pre):
+y_free = max(0, (F_pre - F_s(0)) / k_h); without effort the hand rests closed at y = 0
+with F_tone pressing it there. A slack hand closing onto the tendon is stopped at y = x
+for that substep (no spurious spike).
 
 Typical numbers at MAS 2 (F_tone = 8 N): held quasi-statically at tendon position x
 the tension is F_t = (F_tone + k_h x) / (1 + k_h / k_s), 46 N at x = 20 mm and 56 N at
@@ -132,6 +134,9 @@ _HX711_V_PER_COUNT = 0.5 * 3.3 / 128.0 / 2**23
 COUNTS_PER_N_DEFAULT = _LOADCELL_V_PER_N / _HX711_V_PER_COUNT  # ~21 894
 
 LOADCELL_FAULTS = (None, "silent", "saturated")
+
+# Karnopp stick band [mm/s]: a spool slowing down below this stops and sticks
+_V_STICK = 0.02
 
 
 @dataclass
@@ -326,11 +331,12 @@ class Plant:
     def hand_free_mm(self) -> float:
         """Where the hand would rest on its own (no tendon, no object, no spike)."""
         k = self.params.hand_k_n_per_mm
-        if self._flex0 >= 0.0:
+        pull = self.params.pretension_n - self._flex0
+        if pull <= 0.0:
             return 0.0
         if k <= 0.0:
             return self.params.hand_max_mm
-        return min(self.params.hand_max_mm, -self._flex0 / k)
+        return min(self.params.hand_max_mm, pull / k)
 
     @property
     def tension_n(self) -> float:
@@ -431,6 +437,7 @@ class Plant:
         fsu = fs * self._u
         flex0 = self._flex0
         jammed = self._jammed
+        v_stick = _V_STICK
         x = self._x
         v = self._v
         y = self._y
@@ -441,7 +448,7 @@ class Plant:
         spike_n = self._spike_n
 
         while t < t_end:
-            tn = t + step_us
+            tn = t - t % step_us + step_us  # on the absolute grid: slicing-independent
             if tn > t_end:
                 tn = t_end
             if nc < tn:
@@ -455,14 +462,14 @@ class Plant:
             if jammed:
                 v = 0.0
             elif v > 0.0:
-                v = (m * v + dt * (fsu - ft)) / (m + dt * c_emf)
-                if v < 0.0:
-                    v = 0.0  # through zero: the stiction test decides next substep
+                vn = (m * v + dt * (fsu - ft)) / (m + dt * c_emf)
+                # through zero, or slowing inside the stick band: stop; the stiction
+                # test at rest decides the next substep
+                v = 0.0 if vn < v_stick and vn < v else vn
             elif v < 0.0:
                 load = eta * (ft - fbd) if ft > fbd else 0.0
-                v = (m * v + dt * (fsu - load)) / (m + dt * c_emf)
-                if v > 0.0:
-                    v = 0.0
+                vn = (m * v + dt * (fsu - load)) / (m + dt * c_emf)
+                v = 0.0 if vn > -v_stick and vn > v else vn
             else:
                 net = fsu - ft
                 if net > 0.0:

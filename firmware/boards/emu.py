@@ -16,6 +16,7 @@ _HALF = const(0x20000000)
 _REPLY_HEAD = "<BQiBBiH"
 _REPLY_HEAD_LEN = const(21)
 _TEL_MAX = const(8192)
+_TEL_START = const(15)  # sync header (13 bytes) + u16 record count
 
 
 class _Dout:
@@ -58,8 +59,12 @@ class Board:
     COUNTS_PER_MM = 200.0
 
     def __init__(self):
-        self._rx = open("/dev/fd/" + os.getenv("ORTHO_EMU_RX"), "rb")
-        self._tx = open("/dev/fd/" + os.getenv("ORTHO_EMU_TX"), "wb")
+        rx = os.getenv("ORTHO_EMU_RX")
+        tx = os.getenv("ORTHO_EMU_TX")
+        if rx is None or tx is None:
+            raise SystemExit("emulated board needs ORTHO_EMU_RX/TX (run it from hil/)")
+        self._rx = open("/dev/fd/" + rx, "rb")
+        self._tx = open("/dev/fd/" + tx, "wb")
         self._t = 0
         self._duty = 0
         self._led = 0
@@ -70,7 +75,7 @@ class Board:
         self._head = bytearray(_REPLY_HEAD_LEN)
         self._body = bytearray(4096)
         self._tel = bytearray(_TEL_MAX)
-        self._tel_len = 2  # u16 record count first
+        self._tel_len = _TEL_START
         self._tel_n = 0
         self._dout = _Dout()
         self.loadcell = HX711(self._dout, _Sck(self._dout))
@@ -117,12 +122,11 @@ class Board:
     # link ----------------------------------------------------------------------------
 
     def _sync(self, t_wake):
-        self._tx.write(struct.pack("<BQhBB", _SYNC, t_wake, self._duty, self._led,
-                                   self._myo_mode))
-        struct.pack_into("<H", self._tel, 0, self._tel_n)
-        self._tx.write(memoryview(self._tel)[:self._tel_len])
-        self._tx.flush()
-        self._tel_len = 2
+        # one write per sync: header and queued telemetry share the preallocated buffer
+        struct.pack_into("<BQhBBH", self._tel, 0, _SYNC, t_wake, self._duty, self._led,
+                         self._myo_mode, self._tel_n)
+        self._tx.write(memoryview(self._tel)[:self._tel_len])  # FileIO: unbuffered
+        self._tel_len = _TEL_START
         self._tel_n = 0
         self._read_into(self._head, _REPLY_HEAD_LEN)
         tag, t_now, enc, button, hx_flags, hx_value, n_notif = struct.unpack(

@@ -9,6 +9,7 @@ import time
 
 import machine
 import neopixel
+from core import status
 from drivers.hx711 import HX711
 from machine import PWM, Encoder, Pin
 from micropython import const
@@ -32,15 +33,14 @@ _DUTY_MAX = const(1000)
 _U16 = const(65535)
 _SLEEP_MS_FROM = const(2000)  # waits at least this long yield to FreeRTOS via sleep_ms
 
-# Status LED colours (R, G, B), kept dim; unknown states show white.
+# Status LED colour (R, G, B) per core.status state, kept dim; anything else shows white.
 _COLOURS = {
-    "off": (0, 0, 0),
-    "boot": (12, 12, 12),
-    "emg": (0, 24, 0),
-    "button": (0, 0, 32),
-    "host": (16, 0, 24),
-    "safe": (24, 10, 0),
-    "fault": (40, 0, 0),
+    status.BOOT: (12, 12, 12),  # white
+    status.EMG: (0, 24, 0),  # green: EMG control
+    status.BUTTON: (0, 0, 32),  # blue: button control
+    status.HOST: (16, 0, 24),  # violet: host in charge
+    status.SAFE: (24, 10, 0),  # amber: motor held safe
+    status.FAULT_MODEL: (40, 0, 0),  # red: model refused
 }
 _UNKNOWN = (24, 24, 24)
 
@@ -49,11 +49,11 @@ class Board:
     PROFILE = "esp32s3"
     ROOT = "/"
 
-    # Tendon travel per count: 12 CPR magnetic encoder (both edges of both channels, i.e.
-    # 4x decoding of 3 pulses per motor turn) x 210:1 micro metal gearmotor = 2520 counts per
-    # output turn; the output drives a 10 mm diameter spool, pi * 10 = 31.42 mm of tendon per
-    # turn, so 2520 / 31.42 = 80.2 counts/mm (Pololu's "210:1" is really 209.8:1, 0.1 % off;
-    # calibrate against a ruler if it matters).
+    # Encoder counts per mm of tendon. The 12 CPR magnetic encoder counts both edges of both
+    # channels (3 pulses per motor turn, 4x decoded: phases=4 below); through the 210:1 micro
+    # metal gearmotor that is 12 * 210 = 2520 counts per output turn. The output winds the
+    # tendon on a 10 mm diameter spool, pi * 10 = 31.42 mm per turn: 2520 / 31.42 = 80.2.
+    # (Pololu's "210:1" is 209.8:1, 0.1 % less; calibrate against a ruler if that matters.)
     COUNTS_PER_MM = 80.2
 
     # Microseconds, wrapping with period 2**30 exactly as the core expects.
@@ -81,8 +81,8 @@ class Board:
         )
         self._button = Pin(BUTTON, Pin.IN, Pin.PULL_UP)
         self._np = neopixel.NeoPixel(Pin(LED, Pin.OUT), 1)
-        self._led = ""
-        self.led("boot")
+        self._led = -1
+        self.led(status.BOOT)
 
     def sleep_until(self, t: int) -> None:
         # On the esp32 port sleep_us busy-waits but runs scheduled callbacks (BLE, pin IRQs)
@@ -116,7 +116,7 @@ class Board:
     def button(self) -> bool:
         return not self._button.value()  # raw level, active low; no debouncing here
 
-    def led(self, state: str) -> None:
+    def led(self, state: int) -> None:
         if state == self._led:
             return
         self._led = state

@@ -77,7 +77,8 @@ class App:
         self._tare = []
         self.offset = 0
         self.counts_per_n = cfg["loadcell_counts_per_n"]
-        self.heap_peak = 0
+        self.heap_peak = 0  # live data after a collection
+        self.heap_hw = 0  # allocated (live and garbage) just before a collection
         self.steps = 0
         self.overruns = 0
         self.started = False
@@ -193,14 +194,17 @@ class App:
             return 1.0 if button else 0.0
         if self.mode == MODE_HOST:
             return self.host_fraction
+        it = self.intent
+        if it is None:
+            return 0.0
         if button:
             self.override = True
             return 1.0
         if self.override:  # released: tendon goes at once; EMG must say CLOSE first
-            if self.intent.command == intent.CLOSE:
+            if it.command == intent.CLOSE:
                 self.override = False
             return 0.0
-        return 1.0 if self.intent.command == intent.OPEN else 0.0
+        return 1.0 if it.command == intent.OPEN else 0.0
 
     def _allows(self, button, target):
         """After a fault, resume only once the user's intent no longer asks to open."""
@@ -208,7 +212,8 @@ class App:
             return not button
         if self.mode == MODE_HOST:
             return target == 0.0
-        return self.intent.filter.full() and self.intent.command == intent.CLOSE and not button
+        it = self.intent
+        return it is not None and it.filter.full() and it.command == intent.CLOSE and not button
 
     def step(self, now):
         self._drain()
@@ -274,6 +279,9 @@ class App:
         self.board.motor(self.duty)
 
     def housekeeping(self):
+        before = gc.mem_alloc() if hasattr(gc, "mem_alloc") else 0
+        if before > self.heap_hw:
+            self.heap_hw = before
         gc.collect()
         used = gc.mem_alloc() if hasattr(gc, "mem_alloc") else 0  # CPython: no such figure
         if used > self.heap_peak:
@@ -309,8 +317,10 @@ class App:
             board.motor(0)
             raise
         finally:
-            self.log.event("I", "STOP", "steps=%d frames=%d heap_peak=%d bad=%d overruns=%d" % (
-                self.steps, self.frames, self.heap_peak, self.bad_payloads, self.overruns))
+            self.log.event("I", "STOP", "steps=%d frames=%d heap_peak=%d heap_hw=%d bad=%d "
+                           "overruns=%d" % (self.steps, self.frames, self.heap_peak,
+                                            self.heap_hw, self.bad_payloads,
+                                            self.overruns))
 
 
 def run(board):

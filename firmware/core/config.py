@@ -21,7 +21,7 @@ DEFAULTS = {
     "force_soft_n": 60.0,
     "force_hard_n": 75.0,
     "force_min_n": -15.0,  # a tension load cell reading below this is broken
-    "loadcell_counts_per_n": 4194.3,
+    "loadcell_counts_per_n": 21894.0,  # calibrated per device; this is the nominal cell
     "loadcell_timeout_ms": 60,
     "tare_samples": 8,
     "emg_timeout_ms": 100,

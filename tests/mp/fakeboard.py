@@ -8,7 +8,7 @@ import os
 
 
 class FakeCell:
-    def __init__(self, counts_per_n=4194.3):
+    def __init__(self, counts_per_n=21894.0):
         self.counts_per_n = counts_per_n
         self.force = 0.0
         self.value = None  # when set, read() returns this instead (bad input tests)

@@ -1,0 +1,179 @@
+"""The main job: train on one recorded session, flash an emulated board, replay the rest of
+the session into the firmware over the emulated Myo link, and score the commands the
+firmware issued with the paper's metrics.
+
+    python -m hil.demo --session 12345-1
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from codegen.export import export_forest
+from hil.emg_source import Replay
+from hil.plant import Plant, PlantParams
+from hil.rig import Rig, RunResult
+from host import metrics, train
+from host.datasets import (
+    MYO_READINGS_FIST,
+    MYO_READINGS_REST,
+    MYO_READINGS_WRIST_EXTENSION,
+    OPEN,
+    Recording,
+    concat,
+    load_myo_readings_session,
+    slice_time,
+)
+from host.firmware import use_firmware
+from host.flash import build_image, install_emulated
+
+use_firmware()
+from core import config, features, intent  # noqa: E402
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "myo-readings"
+
+
+@dataclass
+class Split:
+    train: train.Frames
+    test: Recording
+
+
+def split_session(folder: Path, train_share: float = 0.5) -> Split:
+    """First `train_share` of every gesture file trains; the rest of the open (wrist
+    extension) and fist files, back to back, is the stream the device sees."""
+    sess = load_myo_readings_session(folder)
+    parts, rest = [], []
+    for g in (MYO_READINGS_REST, MYO_READINGS_WRIST_EXTENSION, MYO_READINGS_FIST):
+        rec = sess[g]
+        cut = rec.duration_s * train_share
+        parts.append(train.frames(slice_time(rec, 0.0, cut)))
+        if g != MYO_READINGS_REST:
+            rest.append(slice_time(rec, cut, rec.duration_s + 1.0))
+    return Split(train=train.stack(parts), test=concat(rest))
+
+
+def device_config(plant: PlantParams, stroke_mm: float) -> dict:
+    """What calibration writes to config.json for this emulated hand."""
+    return {"mode": "emg", "emg_mode": 0x03, "stroke_mm": stroke_mm,
+            "loadcell_counts_per_n": plant.counts_per_n}
+
+
+def ground_truth(rec: Recording, t0_us: int, t_us: np.ndarray) -> np.ndarray:
+    """Label (0 close / 1 open) in force at each device time, from the replay timeline."""
+    idx = np.clip(np.round((t_us - t0_us) / 1e6 * rec.rate_hz).astype(int), 0, len(rec) - 1)
+    return metrics.intent_to_label(rec.intent[idx])
+
+
+def offline_commands(score, open_index: int, X: np.ndarray, window: int,
+                     l_open: int, l_close: int) -> np.ndarray:
+    """The same frames through the firmware's own intent code, under CPython."""
+    it = intent.Intent(intent.Classifier(score, open_index), window, l_open, l_close)
+    return np.array([it.step(list(map(int, row))) for row in X], dtype=int)
+
+
+def run(session: str, profile: str, build: Path, trees: int, depth: int, seed: int) -> dict:
+    folder = DATA / session
+    split = split_session(folder)
+    model = train.train_forest(split.train, n_estimators=trees, max_depth=depth, seed=seed)
+    cfg = config.DEFAULTS
+    window = intent.window_frames(cfg["median_window_s"], 50)
+    pkg = export_forest(
+        model, build / "package", model_id=f"{session}-rf{trees}d{depth}s{seed}",
+        extra_manifest={
+            "features": {"emg_mode": 0x03, "rate_hz": 50, "channels": list(range(8)),
+                         "envelope_window": features.DEFAULT_WINDOW},
+            "l_open": cfg["l_open"], "l_close": cfg["l_close"],
+            "median_window_s": cfg["median_window_s"],
+        },
+    )
+    plant_params = PlantParams()
+    image = build_image("emu", build / "image")
+    flash = install_emulated(image, build / "flash", pkg.dir,
+                             device_config(plant_params, stroke_mm=20.0))
+    (flash / "events.log").unlink(missing_ok=True)
+    replay = Replay(split.test.emg, split.test.rate_hz, split.test.emg_mode)
+    rig = Rig(flash, Plant(plant_params, seed=seed), replay, profile=profile)
+    rig.effort = _effort_from(split.test, replay)
+    res = rig.run(rig.myo_connect_s + split.test.duration_s + 0.5)
+    return report(res, split, replay, model, pkg.manifest, window)
+
+
+def _effort_from(rec: Recording, replay: Replay):
+    """The subject tries to open while told to open (the plant feels the effort)."""
+    def effort(t_us: int) -> tuple[float, float]:
+        if replay.t0_us is None or t_us < replay.t0_us:
+            return 0.0, 0.0
+        i = min(int((t_us - replay.t0_us) / 1e6 * rec.rate_hz), len(rec) - 1)
+        return (0.3, 0.0) if rec.intent[i] == OPEN else (0.0, 0.0)
+    return effort
+
+
+def report(res: RunResult, split: Split, replay: Replay, model, manifest: dict,
+           window: int) -> dict:
+    tel = res.telemetry
+    if res.returncode not in (0, None) or len(tel) == 0:
+        raise SystemExit("firmware run failed:\n" + "\n".join(res.console[-30:]))
+    t = tel["t_us"]
+    cmd = tel["command"].astype(int)
+    gt = ground_truth(split.test, replay.t0_us, t)
+    summary = metrics.summary(cmd, gt, t / 1e6)
+    test_frames = train.frames(split.test)
+    offline = offline_commands(
+        lambda x: model.predict_proba(np.asarray([x]))[0].tolist(), manifest["open_index"],
+        test_frames.X, window, manifest["l_open"], manifest["l_close"])
+    n = min(len(offline), len(cmd))
+    return {
+        "session": manifest["model_id"],
+        "train_frames": int(len(split.train.y)),
+        "test_frames": int(len(cmd)),
+        "test_s": round(split.test.duration_s, 2),
+        "accuracy": summary["accuracy"],
+        "events": summary["n_events"],
+        "correct_events": summary["n_correct"],
+        "summary": summary,
+        "offline_agreement": float(np.mean(offline[:n] == cmd[:n])) if n else 0.0,
+        "heap_peak": res.heap_peak,
+        "heap_hw": res.heap_hw,
+        "speed_x": round(res.speed, 1),
+        "faults_logged": res.lines(" FAULT "),
+        "model_bytes": manifest["files"]["model.mpy"]["bytes"],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--session", default="12345-1", help="myo-readings session folder")
+    ap.add_argument("--profile", default="esp32s3", choices=["esp32s3", "esp32"])
+    ap.add_argument("--build", type=Path, default=Path("build/demo"))
+    ap.add_argument("--trees", type=int, default=10)
+    ap.add_argument("--depth", type=int, default=8)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    out = run(args.session, args.profile, args.build, args.trees, args.depth, args.seed)
+    s = out["summary"]
+    print(f"model {out['session']}: {out['train_frames']} training frames, "
+          f"model.mpy {out['model_bytes']} bytes")
+    print(f"replayed {out['test_s']} s into the firmware ({out['test_frames']} frames) "
+          f"at {out['speed_x']}x real time")
+    print(f"accuracy        {100 * out['accuracy']:.1f} %")
+    print(f"correct events  {out['correct_events']}/{out['events']}")
+    lat = s["median_latency_s"]
+    if lat is not None:
+        print(f"median latency  {1000 * lat:.0f} ms")
+    print(f"spurious/min    {s['spurious_changes_per_min']:.2f}")
+    print(f"heap            live peak {out['heap_peak']} B, before-collect peak "
+          f"{out['heap_hw']} B")
+    print(f"offline == HIL  {100 * out['offline_agreement']:.2f} % of frames")
+    (args.build / "report.json").write_text(json.dumps(out, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
