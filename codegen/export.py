@@ -10,8 +10,8 @@ list in `classes_` order; `manifest["open_index"]` says which entry is OPEN (lab
 The source is m2cgen's, unmodified: it already runs under MicroPython (`add_vectors` is
 `[sum(i) for i in zip(v1, v2)]`; zip and sum over tuples exist there) and adds the tree
 votes in sklearn's order, so the vote sums are bit-identical to sklearn's. Only the final
-averaging differs: m2cgen multiplies by 1/n where sklearn divides by n, a difference of at
-most an ulp that applies to both classes alike, so it cannot reorder them.
+averaging differs: m2cgen multiplies by 1/n where sklearn divides by n (an ulp or so); both
+are monotone and apply to both classes alike, so neither can reorder the two classes.
 """
 
 from __future__ import annotations

@@ -1,11 +1,11 @@
 """The physical world of the orthosis: motor, tendon, spastic hand, load cell, encoder.
 
 Pure CPython scalar model, advanced in lockstep with the emulator's virtual clock by
-`Plant.advance(t_us)`. Internal substeps are at most `PlantParams.substep_us` (1 ms by
-default) and are also cut at every HX711 conversion instant and at the end of a force
-spike, so the result does not depend on how the harness slices time (beyond the 1 ms
-grid). Everything random comes from one `random.Random(seed)`; equal seeds and equal
-inputs give bit-identical runs.
+`Plant.advance(t_us)`. Internal substeps lie on an absolute grid of
+`PlantParams.substep_us` (1 ms by default) and are also cut at every HX711 conversion
+instant and at the end of a force spike, so the result does not depend on how the
+harness slices time as long as it calls on grid points. Everything random comes from
+one `random.Random(seed)`; equal seeds and equal inputs give bit-identical runs.
 
 Sign conventions (as docs/board-interface.md): duty is signed permille, positive
 retracts the tendon (opens the hand). Tendon position x [mm] is 0 when fully extended
@@ -31,10 +31,10 @@ scaled by a backdrive efficiency eta_b,
 
     L(v < 0) = eta_b * max(0, F_t - F_bd)          F_bd = 40 N, eta_b = 0.5
 
-and at rest the gearbox sticks (Karnopp stiction: a spool slowing through |v| < 0.02 mm/s
-stops) unless F_stall*u > F_t (the motor
-wins, retracts) or F_stall*u < eta_b*max(0, F_t - F_bd) (extends, driven by the motor
-and/or back-driven by the hand). Consequences: with u = 0 the spool holds any tension
+and at rest the gearbox sticks (Karnopp stiction: a spool slowing down through
+|v| < 0.02 mm/s stops) unless F_stall*u > F_t (the motor wins, retracts) or
+F_stall*u < eta_b*max(0, F_t - F_bd) (extends, driven by the motor and/or back-driven
+by the hand). Consequences: with u = 0 the spool holds any tension
 up to 40 N without creep; above it, it back-drives slowly against the rotor's braking
 line (u = 0 keeps the F_stall*(-v/v_max) term: the reflected no-load drag of a 210:1
 train stops the spool within a few tau_m anyway), e.g. ~0.8 mm/s at 48 N and ~3.8 mm/s
@@ -73,8 +73,8 @@ piecewise linear) and integrated implicitly in y, within the constraints
 y_min <= y <= hand_max_mm (30 mm, anatomical full extension), y_min = 0 or the width
 of a grasped object. Free equilibrium (slack tendon, F_t = F_pre):
 y_free = max(0, (F_pre - F_s(0)) / k_h); without effort the hand rests closed at y = 0
-with F_tone pressing it there. A slack hand closing onto the tendon is stopped at y = x
-for that substep (no spurious spike).
+with F_tone pressing it there. The implicit step keeps the tension continuous when a
+slack hand snaps shut onto the tendon (the force builds over b_h / (k_s + k_h) = 24 ms).
 
 Typical numbers at MAS 2 (F_tone = 8 N): held quasi-statically at tendon position x
 the tension is F_t = (F_tone + k_h x) / (1 + k_h / k_s), 46 N at x = 20 mm and 56 N at
@@ -98,7 +98,7 @@ HX711's AVDD = 3.3 V: 6.6 mV at full scale, 33.65 uV/N. HX711 channel A, gain 12
 full-scale differential input +-0.5*AVDD/128 = +-12.89 mV over +-2^23 counts, i.e.
 1.537 nV per count:
 
-    counts_per_n = 33.65e-6 / 1.537e-9 = 21 894 counts/N   (saturates near 380 N)
+    counts_per_n = 33.65e-6 / 1.537e-9 = 21 898 counts/N   (saturates near 376 N)
 
     raw = clamp(round(offset + counts_per_n * F_t + N(0, sigma)), -0x800000, 0x7FFFFF)
 
@@ -118,6 +118,7 @@ which also gives ~15 mm/s at the ~70 rpm no-load speed of the 6 V 210:1 class. F
 `encoder_stuck()` freezes the count (broken cable); motion meanwhile is lost.
 `button` is a plain attribute the harness sets.
 """
+
 from __future__ import annotations
 
 import math
@@ -131,7 +132,7 @@ HX711_MIN = -0x800000
 _LOADCELL_FS_N = 20.0 * 9.80665
 _LOADCELL_V_PER_N = 2e-3 * 3.3 / _LOADCELL_FS_N
 _HX711_V_PER_COUNT = 0.5 * 3.3 / 128.0 / 2**23
-COUNTS_PER_N_DEFAULT = _LOADCELL_V_PER_N / _HX711_V_PER_COUNT  # ~21 894
+COUNTS_PER_N_DEFAULT = _LOADCELL_V_PER_N / _HX711_V_PER_COUNT  # ~21 898
 
 LOADCELL_FAULTS = (None, "silent", "saturated")
 
@@ -490,7 +491,7 @@ class Plant:
 
             # hand: F_t(x, y) = F_s(y) + F_d(ydot), implicit in y.
             # F_net(y) = a - k y is the force left for the dampers.
-            if x > y:
+            if x >= y:
                 k = ks + kh
                 a = pre + ks * x - flex
             else:
@@ -500,8 +501,6 @@ class Plant:
                 yn = (bsum * y + dt * (a + bs_vc)) / (bsum + dt * k)
             else:
                 yn = (bh * y + dt * a) / (bh + dt * k)
-            if x <= y and yn < x:
-                yn = x  # a slack hand closing meets the tendon
             if yn < ymin:
                 yn = ymin
             elif yn > ymax:

@@ -1,4 +1,5 @@
 """The emulated physical world: motor, tendon, spastic hand, HX711 load cell, encoder."""
+
 import statistics
 
 import pytest
@@ -177,7 +178,11 @@ def test_tension_continuous_when_hand_catches_the_tendon():
     trace = run(p, 0, 1.0)
     steps = [abs(b[3] - a[3]) for a, b in zip(trace, trace[1:], strict=False)]
     assert max(steps) < 1.0
-    assert p.tension_n == pytest.approx(max(r[3] for r in trace), abs=0.5)  # no overshoot
+    prm = p.params
+    y = (prm.pretension_n + 10.0 * p.x_mm - prm.tone_n) / 12.5  # quasi-static, taut
+    assert p.hand_mm == pytest.approx(y, abs=0.01)
+    assert p.tension_n == pytest.approx(0.5 + 10.0 * (p.x_mm - y), abs=0.1)
+    assert p.tension_n == pytest.approx(max(r[3] for r in trace), abs=0.1)  # no overshoot
 
 
 def test_higher_spasticity_higher_peak_tension():
@@ -274,7 +279,7 @@ def test_hx711_counts_offset_plus_scale_times_force():
     assert len(resid) in (400, 401)
     assert abs(statistics.mean(resid)) < 4 * prm.noise_counts / 20
     assert statistics.stdev(resid) == pytest.approx(prm.noise_counts, rel=0.15)
-    assert prm.counts_per_n == pytest.approx(21_894, rel=0.001)
+    assert prm.counts_per_n == pytest.approx(21_898, rel=0.001)
     # and at rest, slack
     q = Plant(prm, seed=5)
     raws = [c[1] for c in conversions(q, 2.0)]
