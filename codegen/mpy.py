@@ -9,6 +9,10 @@ mpy-cross has its own GC heap, 2 MiB by default (`mpy-cross -h`: `heapsize=<n> .
 source needs ~600 KiB, 568 KB needs ~1.7 MiB), so past ~650 KB of source (about 35 trees of
 depth 8) the default runs out with a bare "MemoryError:". With `heap=None` we pass
 `-X heapsize=` sized from the source (4x, rounded up to MiB) and double it on a MemoryError.
+
+Compile time grows quadratically with the number of float constants (mpy-cross dedups each
+new constant by a linear scan of the module's constant table): depth-8 forests of 10, 30, 60
+and 100 trees take about 0.6 s, 7 s, 35 s and 113 s.
 """
 
 from __future__ import annotations

@@ -59,6 +59,17 @@ def split_session(folder: Path, train_share: float = 0.5) -> Split:
     return Split(train=train.stack(parts), test=concat(rest))
 
 
+def manifest_extra() -> dict:
+    """Feature spec and control parameters the package carries to the device."""
+    cfg = config.DEFAULTS
+    return {
+        "features": {"emg_mode": 0x03, "rate_hz": 50, "channels": list(range(8)),
+                     "envelope_window": features.DEFAULT_WINDOW},
+        "l_open": cfg["l_open"], "l_close": cfg["l_close"],
+        "median_window_s": cfg["median_window_s"],
+    }
+
+
 def device_config(plant: PlantParams, stroke_mm: float) -> dict:
     """What calibration writes to config.json for this emulated hand."""
     return {"mode": "emg", "emg_mode": 0x03, "stroke_mm": stroke_mm,
@@ -82,17 +93,10 @@ def run(session: str, profile: str, build: Path, trees: int, depth: int, seed: i
     folder = DATA / session
     split = split_session(folder)
     model = train.train_forest(split.train, n_estimators=trees, max_depth=depth, seed=seed)
-    cfg = config.DEFAULTS
-    window = intent.window_frames(cfg["median_window_s"], 50)
-    pkg = export_forest(
-        model, build / "package", model_id=f"{session}-rf{trees}d{depth}s{seed}",
-        extra_manifest={
-            "features": {"emg_mode": 0x03, "rate_hz": 50, "channels": list(range(8)),
-                         "envelope_window": features.DEFAULT_WINDOW},
-            "l_open": cfg["l_open"], "l_close": cfg["l_close"],
-            "median_window_s": cfg["median_window_s"],
-        },
-    )
+    window = intent.window_frames(config.DEFAULTS["median_window_s"], 50)
+    pkg = export_forest(model, build / "package",
+                        model_id=f"{session}-rf{trees}d{depth}s{seed}",
+                        extra_manifest=manifest_extra())
     plant_params = PlantParams()
     image = build_image("emu", build / "image")
     flash = install_emulated(image, build / "flash", pkg.dir,

@@ -49,6 +49,7 @@ class RunResult:
     console: list[str]
     telemetry: np.ndarray  # structured: t_us (unwrapped) + the telemetry fields
     trace: np.ndarray  # per sync: t_us, x_mm, hand_mm, tension_n, duty, led
+    conversions: np.ndarray  # HX711: conversion time, time handed to the board, counts
     sim_s: float
     wall_s: float
     returncode: int | None
@@ -81,6 +82,12 @@ class Rig:
     effort: Callable[[int], tuple[float, float]] | None = None
     myo_connect_s: float = 0.3  # armband link up this long after the firmware asks
     myo_online: bool = True
+    injected: list[tuple[int, int, bytes]] = field(default_factory=list)
+
+    def inject(self, t_s: float, char: int, payload: bytes) -> None:
+        """An extra notification from the armband at t_s (corrupt ones, for tests)."""
+        self.injected.append((round(t_s * 1e6), char, payload))
+        self.injected.sort(key=lambda n: n[0])
 
     def at(self, t_s: float, fn: Callable[[Rig], None]) -> None:
         """Run fn(rig) when the virtual clock reaches t_s."""
@@ -108,6 +115,7 @@ class Rig:
         wall0 = time.perf_counter()
         tel: list[tuple] = []
         trace: list[tuple] = []
+        conversions: list[tuple] = []
         syncs = 0
         stream_start: int | None = None
         try:
@@ -139,7 +147,13 @@ class Rig:
                     notifs = self.replay.due(t_wake)
                     if not self.myo_online:
                         notifs = []
+                if myo_mode:
+                    while self.injected and self.injected[0][0] <= t_wake:
+                        notifs.append(self.injected.pop(0))
+                    notifs.sort(key=lambda n: n[0])
                 conv = self.plant.poll_conversion()
+                if conv is not None:
+                    conversions.append((self._last_conversion_us(), t_wake, conv))
                 flags = (1 if conv is not None else 0) | (2 if self.plant.loadcell_silent else 0)
                 out = [REPLY.pack(0x52, t_wake, self.plant.encoder_counts(),
                                   1 if self.plant.button else 0, flags, conv or 0, len(notifs))]
@@ -161,6 +175,7 @@ class Rig:
             console=console,
             telemetry=_structured(tel, TEL_FIELDS),
             trace=_structured(trace, TRACE_FIELDS),
+            conversions=_structured(conversions, ["t_us", "delivered_us", "counts"]),
             sim_s=self.plant.t_us / 1e6, wall_s=wall, returncode=proc.returncode, syncs=syncs,
         )
         stop = result.lines(" STOP ")
@@ -169,6 +184,10 @@ class Rig:
             if m:
                 result.heap_peak, result.heap_hw = int(m.group(1)), int(m.group(2))
         return result
+
+    def _last_conversion_us(self) -> int:
+        period = self.plant.params.hx_period_us
+        return (self.plant.t_us // period) * period
 
     def _advance(self, t_wake: int) -> None:
         while self.events and self.events[0][0] <= t_wake:

@@ -60,13 +60,13 @@ class App:
         self._last_frame = None
         self.intent = None
         self.model = None
-        self._load_model()
         self.mode = MODES.get(cfg["mode"], MODE_BUTTON)
+        self.armed = False
+        self._load_model()
         if self.mode == MODE_EMG and self.intent is None:
             self.mode = MODE_BUTTON
         self.tel = Telemetry()
         self.duty = 0
-        self.armed = False
         self.override = False  # button held in EMG mode
         self.host_fraction = 0.0
         self._button = False
@@ -103,8 +103,14 @@ class App:
             self.log.event("I", "MODEL", "loaded %s L_O=%d L_C=%d window=%d" % (
                 self.model, l_open, l_close, window))
         except Exception as e:  # ModelError, or a manifest with wrong types
-            self.intent = None
-            self._note(faults.MODEL, "model refused: %s; button only" % e)
+            self._drop_model("model refused: %s; button only" % e)
+
+    def _drop_model(self, why):
+        self.intent = None
+        if self.mode == MODE_EMG:
+            self.mode = MODE_BUTTON
+            self.armed = False
+        self._note(faults.MODEL, why)
 
     def start(self):
         self.board.motor(0)
@@ -156,11 +162,13 @@ class App:
     def _frame(self, features, t):
         self.frames += 1
         it = self.intent
+        p = p2 = cmd = 0
         if it is not None:
-            it.step(features)
-            p, p2, cmd = it.p_open, it.p_open2, it.command
-        else:
-            p = p2 = cmd = 0
+            try:
+                it.step(features)
+                p, p2, cmd = it.p_open, it.p_open2, it.command
+            except Exception as e:  # the model itself is broken: stop trusting it
+                self._drop_model("model failed at run time: %r; button only" % (e,))
         rec = self.tel.pack(
             t, self.frames, p, p2, cmd, self.mode, self.safety.active | self.info,
             self.tendon.x, self.safety.force, self.duty,

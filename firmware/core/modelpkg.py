@@ -73,4 +73,16 @@ def load(root, emg_mode):
     score = getattr(module, "score", None)
     if score is None:
         raise ModelError("model has no score()")
+    _self_test(score, manifest.get("n_features", 8))
     return score, manifest
+
+
+def _self_test(score, n):
+    """A damaged .mpy can import and fail only when run: run it once before trusting it."""
+    try:
+        p = score([0] * n)
+        ok = len(p) == 2 and -1e-6 <= p[0] <= 1.000001 and abs(p[0] + p[1] - 1.0) < 1e-4
+    except Exception as e:
+        raise ModelError("model self-test failed: %r" % (e,))
+    if not ok:
+        raise ModelError("model self-test gave %r, not two probabilities" % (p,))

@@ -1,0 +1,284 @@
+"""Per-operation timings of the firmware inside MicroPython (run by hil/bench.py).
+
+    MICROPYPATH=IMAGE:ROOT/package micropython -X heapsize=192K bench_pipeline.py PAYLOADS ROOT
+
+PAYLOADS (or $BENCH_PAYLOADS) is a file of Myo mode 0x03 notifications, 16 bytes each
+(two 200 Hz samples of 8 int8), in arrival order. ROOT (or $BENCH_ROOT) is a flash folder
+whose package/ holds manifest.json and model.mpy, loaded with core.modelpkg as the device
+does. Knobs: $BENCH_REPEAT passes over the file for the pipeline figures (best pass
+reported, default 3), $BENCH_LIMIT payloads per pass (default all), $BENCH_STEPS control
+steps per App run (default: one per payload, as at 100 notifications/s and 100 Hz).
+
+Prints one `key=value` line per figure; times are microseconds from time.ticks_us. Only
+the measured calls sit between the two ticks; reading the file, filling buffers and
+collecting garbage happen outside them.
+"""
+import gc
+import os
+import sys
+import time
+from array import array
+
+from core import config, intent, modelpkg, myo
+from core.app import GC_EVERY, MODE_BUTTON, MODE_EMG, App
+from core.features import RawEnvelope
+from core.ringbuf import SLOT
+from core.ticks import add
+from fakeboard import FakeBoard
+
+CHUNK = 32  # payloads per timed batch (16 feature frames)
+ticks_us = time.ticks_us
+ticks_diff = time.ticks_diff
+
+
+def _arg(i, env):
+    if len(sys.argv) > i:
+        return sys.argv[i]
+    v = os.getenv(env)
+    if v is None:
+        print("usage: bench_pipeline.py PAYLOADS ROOT (or $BENCH_PAYLOADS, $BENCH_ROOT)")
+        sys.exit(2)
+    return v
+
+
+def _int_env(name, default):
+    v = os.getenv(name)
+    return int(v) if v else default
+
+
+def emit(key, value):
+    if isinstance(value, float):
+        print("%s=%.3f" % (key, value))
+    else:
+        print("%s=%d" % (key, value))
+
+
+class Payloads:
+    """Streams the file into a pool of ring-sized slots, CHUNK at a time."""
+
+    def __init__(self, path, limit):
+        self.path = path
+        self.limit = limit
+        self.slots = [bytearray(SLOT) for _ in range(CHUNK)]
+        self._views = [memoryview(s)[:myo.RAW_LEN] for s in self.slots]
+        self._f = None
+        self._left = 0
+
+    def rewind(self):
+        if self._f is not None:
+            self._f.close()
+        self._f = open(self.path, "rb")
+        self._left = self.limit
+
+    def fill(self):
+        """Next chunk into self.slots; returns how many payloads it holds (0: end)."""
+        n = 0
+        while n < CHUNK and self._left != 0:
+            if self._f.readinto(self._views[n]) != myo.RAW_LEN:
+                self._left = 0
+                break
+            n += 1
+            self._left -= 1
+        return n
+
+    def close(self):
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+
+
+def make_intent(root):
+    score, manifest = modelpkg.load(root, myo.EMG_RAW)
+    cfg = config.DEFAULTS
+    window = intent.window_frames(manifest.get("median_window_s", cfg["median_window_s"]), 50)
+    clf = intent.Classifier(score, manifest["open_index"])
+    it = intent.Intent(clf, window, manifest.get("l_open", cfg["l_open"]),
+                       manifest.get("l_close", cfg["l_close"]))
+    return it, manifest
+
+
+def bench_pipeline(src, root, repeat):
+    """Front end per notification, and Intent.step (plus its two halves) per frame."""
+    it, manifest = make_intent(root)
+    clf = it.classifier
+    s1 = array("l", [0] * myo.CHANNELS)
+    s2 = array("l", [0] * myo.CHANNELS)
+    frames = [array("l", [0] * myo.CHANNELS) for _ in range(CHUNK)]  # 2 per payload at most
+    ps = array("H", [0] * CHUNK)
+    slots = src.slots
+    best = None
+    alloc = 0
+    alloc_frames = 0
+    for rep in range(repeat):
+        fe = RawEnvelope(manifest["features"].get("envelope_window", 40))
+        fx = RawEnvelope(fe.window)
+        it.reset()
+        filt = intent.Intent(clf, it.filter.size, it.thresholds.l_open, it.thresholds.l_close)
+        t_fe = t_it = t_clf = t_filt = 0
+        n_pay = n_frames = opens = 0
+        src.rewind()
+        while True:
+            n = src.fill()
+            if not n:
+                break
+            # features for this chunk, untimed (a second envelope sees the same stream)
+            m = 0
+            for i in range(n):
+                myo.decode_raw(slots[i], myo.RAW_LEN, s1, s2)
+                for s in (s1, s2):
+                    if fx.push(s):
+                        f = frames[m]
+                        for c in range(myo.CHANNELS):
+                            f[c] = fx.frame[c]
+                        m += 1
+            gc.collect()
+            t0 = ticks_us()
+            for i in range(n):
+                slot = slots[i]
+                if not myo.decode_raw(slot, myo.RAW_LEN, s1, s2):
+                    fe.push(s1)
+                    fe.push(s2)
+            t_fe += ticks_diff(ticks_us(), t0)
+            n_pay += n
+            if not m:
+                continue
+            gc.collect()
+            a0 = gc.mem_alloc()
+            t0 = ticks_us()
+            for i in range(m):
+                opens += it.step(frames[i])
+            t_it += ticks_diff(ticks_us(), t0)
+            a1 = gc.mem_alloc()
+            if rep == 0 and a1 >= a0:  # below: a collection ran inside, no figure
+                alloc += a1 - a0
+                alloc_frames += m
+            gc.collect()
+            t0 = ticks_us()
+            for i in range(m):
+                ps[i] = clf.p_open(frames[i])
+            t_clf += ticks_diff(ticks_us(), t0)
+            t0 = ticks_us()
+            for i in range(m):
+                filt.step_p(ps[i])
+            t_filt += ticks_diff(ticks_us(), t0)
+            n_frames += m
+        if not n_frames:
+            raise SystemExit("no feature frames in the payload file")
+        for c in range(myo.CHANNELS):
+            if fe.frame[c] != fx.frame[c]:
+                raise SystemExit("front end and feature pass disagree")
+        got = (t_fe / n_pay, t_it / n_frames, t_clf / n_frames, t_filt / n_frames)
+        if best is None:
+            best = list(got)
+            first = (n_pay, n_frames, opens)
+        else:
+            best = [min(a, b) for a, b in zip(best, got)]
+    src.close()
+    emit("payloads", first[0])
+    emit("frames", first[1])
+    emit("opens", first[2])
+    emit("frontend_us_per_payload", best[0])
+    emit("intent_us_per_frame", best[1])
+    emit("classify_us_per_frame", best[2])
+    emit("filter_us_per_frame", best[3])
+    emit("intent_alloc_b_per_frame", alloc / alloc_frames if alloc_frames else 0.0)
+
+
+def _fresh_root(root):
+    try:
+        os.mkdir(root)
+    except OSError:
+        pass
+    try:
+        os.remove(root + "/events.log")
+    except OSError:
+        pass
+    return root
+
+
+def bench_steps(name, board, mode, steps, src=None):
+    """App.step(now) on the fake board; payloads (if any) reach the handler between steps."""
+    cfg = dict(config.DEFAULTS)
+    cfg["mode"] = "emg" if mode == MODE_EMG else "button"
+    app = App(board, cfg)
+    if app.mode != mode:
+        raise SystemExit("%s: app came up in mode %d (model refused?)" % (name, app.mode))
+    app.start()
+    app.started = True
+    app.housekeeping()
+    period = app.period
+    total = worst = frame_total = 0
+    frame_steps = 0
+    gc_total = gcs = 0
+    done = 0
+    n = i = 0
+    if src is not None:
+        src.rewind()
+    while done < steps:
+        if src is not None:
+            if i == n:
+                n = src.fill()
+                i = 0
+                if not n:
+                    break
+            board.handler(done % 4, src.slots[i])  # IRQ context, outside the timing
+            i += 1
+        else:
+            board.pressed = (done // 100) % 2 == 1  # 1 s held, 1 s released
+        now = board.ticks_us()
+        frames0 = app.frames
+        t0 = ticks_us()
+        app.step(now)
+        dt = ticks_diff(ticks_us(), t0)
+        total += dt
+        if dt > worst:
+            worst = dt
+        if app.frames != frames0:
+            frame_total += dt
+            frame_steps += 1
+        app.steps += 1
+        done += 1
+        if app.steps % GC_EVERY == 0:
+            t0 = ticks_us()
+            app.housekeeping()
+            gc_total += ticks_diff(ticks_us(), t0)
+            gcs += 1
+        board.duties.clear()
+        board.records.clear()
+        board.sleep_until(add(now, period))
+    if src is not None:
+        src.close()
+    if not done:
+        raise SystemExit("%s: no control steps ran" % name)
+    emit(name + "_steps", done)
+    emit(name + "_step_us", total / done)
+    emit(name + "_step_max_us", worst)
+    if mode == MODE_EMG:
+        emit(name + "_frames", app.frames)
+        emit(name + "_frame_step_us", frame_total / frame_steps if frame_steps else 0.0)
+    emit(name + "_gc_us", gc_total / gcs if gcs else 0.0)
+    emit(name + "_heap_peak", app.heap_peak)
+    emit(name + "_heap_hw", app.heap_hw)
+
+
+def main():
+    path = _arg(1, "BENCH_PAYLOADS")
+    root = _arg(2, "BENCH_ROOT").rstrip("/")
+    repeat = _int_env("BENCH_REPEAT", 3)
+    limit = _int_env("BENCH_LIMIT", -1)
+    src = Payloads(path, limit)
+    gc.collect()
+    emit("heap", gc.mem_alloc() + gc.mem_free())
+    emit("mpy", 1 if intent.__file__.endswith(".mpy") else 0)  # compiled image in use
+    bench_pipeline(src, root, repeat)
+    gc.collect()
+    steps = _int_env("BENCH_STEPS", -1)
+    bench_steps("button", FakeBoard(_fresh_root(root + "/nomodel")), MODE_BUTTON,
+                steps if steps > 0 else 3000)
+    gc.collect()
+    bench_steps("emg", FakeBoard(_fresh_root(root)), MODE_EMG,
+                steps if steps > 0 else 1 << 29, src)
+    print("done=1")
+
+
+main()

@@ -1,0 +1,317 @@
+"""Hardware-in-loop: the flashed firmware (compiled .mpy, emulated board) in the real
+MicroPython unix port at the profile's heap, closed loop with the emulated plant.
+
+Time bounds below are the device's own virtual time, not wall-clock time.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from core import faults, profiles
+from hil import demo
+from hil.emg_source import Replay
+from hil.plant import Plant, PlantParams
+from hil.rig import Rig, RigError, RunResult
+
+PERIOD_US = 10_000  # control period at the default 100 Hz
+STROKE = 20.0
+
+
+def press(rig: Rig) -> None:
+    rig.plant.button = True
+
+
+def release(rig: Rig) -> None:
+    rig.plant.button = False
+
+
+def decided(res: RunResult) -> tuple[np.ndarray, np.ndarray]:
+    """(time the firmware set each duty, duty). Row i of the trace holds the duty applied
+    up to its t_us, which the firmware chose at the previous row's time."""
+    tr = res.trace
+    return tr["t_us"][:-1], tr["duty"][1:]
+
+
+def first_release_at_or_after(res: RunResult, t_us: float) -> float:
+    t, duty = decided(res)
+    idx = np.where((t >= t_us) & (duty <= 0))[0]
+    assert len(idx), "never released"
+    return float(t[idx[0]])
+
+
+def retracting_before(res: RunResult, t_us: float) -> bool:
+    t, duty = decided(res)
+    return bool(duty[t < t_us][-1] > 0)
+
+
+def log_times(res: RunResult, word: str, code: str) -> list[float]:
+    """Device-time (us) of every log line `word code`."""
+    out = []
+    for ln in res.console:
+        parts = ln.split()
+        if len(parts) >= 4 and parts[2] == word and parts[3] == code:
+            out.append(int(parts[0]) * 1000.0)
+    return out
+
+
+def first_conversion_above(res: RunResult, newtons: float, after_us: float) -> float:
+    """Time of the first HX711 conversion after `after_us` reading above `newtons`."""
+    c = res.conversions
+    tare = [ln for ln in res.console if " TARE " in ln][0]
+    offset = int(tare.split("offset=")[1])
+    force = (c["counts"] - offset) / PlantParams().counts_per_n
+    idx = np.where((c["t_us"] >= after_us) & (force > newtons))[0]
+    assert len(idx), f"no conversion above {newtons} N"
+    return float(c["t_us"][idx[0]])
+
+
+def conversion_after(t_us: float, period: int = 12_500) -> float:
+    return float(-(-t_us // period) * period)
+
+
+def test_step_response_settles_without_overshoot(make_flash):
+    """Button step to the full 20 mm stroke against a MAS-2 hand: slew-limited by the
+    motor under load; overshoot below 0.5 mm (2.5 %), inside +-2 % within 3.5 s."""
+    rig = Rig(make_flash("button"), Plant(PlantParams(spasticity=2.0), seed=1))
+    rig.at(1.0, press)
+    res = rig.run(6.0)
+    t = res.trace["t_us"] / 1e6
+    x = res.trace["x_mm"]
+    after = t > 1.0
+    assert x[after].max() - STROKE < 0.5
+    outside = np.where(after & (np.abs(x - STROKE) > 0.02 * STROKE))[0]
+    assert t[outside[-1]] - 1.0 < 3.5
+    assert abs(x[-1] - STROKE) < 0.4
+    assert res.returncode == 0
+
+
+def test_button_sequence_hold_retracts_release_releases_at_once(make_flash):
+    rig = Rig(make_flash("button"), Plant(PlantParams(), seed=2))
+    for t_on, t_off in ((1.0, 4.5), (6.5, 7.5), (9.0, 12.5)):
+        rig.at(t_on, press)
+        rig.at(t_off, release)
+    res = rig.run(15.0)
+    t, duty = decided(res)
+    x = res.trace["x_mm"]
+    tt = res.trace["t_us"]
+    for t_on, t_off in ((1.0, 4.5), (6.5, 7.5), (9.0, 12.5)):
+        on, off = t_on * 1e6, t_off * 1e6
+        assert first_release_at_or_after(res, off) - off <= PERIOD_US
+        assert duty[(t > on + 2 * PERIOD_US) & (t < off)].min() > 0 or t_off - t_on < 1.5
+    assert x[(tt > 4.0e6) & (tt < 4.5e6)].min() > 0.95 * STROKE  # fully open while held
+    assert 2.0 < x[(tt > 7.4e6) & (tt < 7.5e6)].max() < 0.95 * STROKE  # short press: partway
+    assert x[(tt > 14.5e6)].max() < 0.5  # released: home, motor off
+    assert duty[t > 14.5e6].max() == 0 and duty[t > 14.5e6].min() == 0
+
+
+def _hold_then(make_flash, fault_at: float, inject, duration: float = 5.0, **cfg):
+    rig = Rig(make_flash("button", **cfg), Plant(PlantParams(), seed=3))
+    rig.at(1.0, press)
+    rig.at(fault_at, inject)
+    return rig
+
+
+def test_soft_force_limit_stops_retraction_without_fault(make_flash):
+    rig = _hold_then(make_flash, 2.0, lambda r: r.plant.force_spike(60.0, 300_000))
+    res = rig.run(3.0)
+    observable = first_conversion_above(res, 60.0, 2.0e6)  # force_soft_n
+    assert retracting_before(res, observable)
+    t, duty = decided(res)
+    stop = t[(t >= observable) & (duty <= 0)][0]
+    assert stop - observable <= PERIOD_US
+    assert duty[(t >= stop) & (t < 2.25e6)].min() == 0  # held, not released: no fault
+    assert not log_times(res, "FAULT", "FORCE_HARD")
+
+
+def test_force_spike_hard_limit_releases_within_one_period(make_flash):
+    rig = _hold_then(make_flash, 2.0, lambda r: r.plant.force_spike(90.0, 300_000))
+    rig.at(3.0, release)
+    rig.at(4.0, press)
+    res = rig.run(5.5)
+    observable = first_conversion_above(res, 75.0, 2.0e6)  # force_hard_n
+    t, duty = decided(res)
+    assert duty[t < observable][-1] >= 0  # holding (the soft limit already stopped it)
+    extend = t[(t >= observable) & (duty < 0)][0]
+    assert extend - observable <= PERIOD_US  # the hard limit releases at once
+    assert log_times(res, "FAULT", "FORCE_HARD")
+    assert duty[(t > observable) & (t < 3.0e6)].max() <= 0  # button still held: no resume
+    assert duty[(t > 4.1e6)].max() > 0  # cleared, released, pressed again: works again
+
+
+def test_loadcell_silent_goes_safe_and_resumes_after_it_answers(make_flash):
+    rig = _hold_then(make_flash, 2.0, lambda r: r.plant.loadcell_fault("silent"))
+    rig.at(3.0, lambda r: r.plant.loadcell_fault(None))
+    rig.at(3.0, release)
+    rig.at(4.5, press)
+    res = rig.run(6.0)
+    c = res.conversions
+    last_delivered = c["delivered_us"][c["delivered_us"] <= 2.0e6].max()
+    observable = last_delivered + 60_000  # loadcell_timeout_ms
+    assert retracting_before(res, observable)
+    assert first_release_at_or_after(res, observable) - observable <= PERIOD_US
+    assert log_times(res, "FAULT", "LOADCELL_SILENT")
+    assert log_times(res, "CLEAR", "LOADCELL_SILENT")
+    t, duty = decided(res)
+    assert duty[(t > 4.6e6)].max() > 0
+
+
+def test_loadcell_saturated_is_a_range_fault(make_flash):
+    rig = _hold_then(make_flash, 2.0, lambda r: r.plant.loadcell_fault("saturated"))
+    res = rig.run(3.0)
+    observable = conversion_after(2.0e6)
+    assert first_release_at_or_after(res, observable) - observable <= PERIOD_US
+    assert log_times(res, "FAULT", "LOADCELL_RANGE")
+    t, duty = decided(res)
+    assert duty[t > observable + PERIOD_US].max() <= 0
+
+
+def test_stall_detected_and_released(make_flash):
+    rig = _hold_then(make_flash, 1.5, lambda r: r.plant.motor_stall(True))
+    rig.at(2.5, lambda r: r.plant.motor_stall(False))
+    res = rig.run(4.0)
+    assert retracting_before(res, 1.5e6 + 300_000)
+    # observable once the jam has lasted stall_ms, measured from two encoder reads
+    observable = 1.5e6 + 300_000 + 2 * PERIOD_US
+    assert log_times(res, "FAULT", "STALL")
+    assert first_release_at_or_after(res, observable) - observable <= PERIOD_US
+    t, duty = decided(res)
+    assert duty[(t > observable + PERIOD_US) & (t < 4.0e6)].max() <= 0  # held: no resume
+
+
+@pytest.fixture
+def emg_rig(make_flash, split):
+    def make(**cfg) -> Rig:
+        rec = split.test
+        replay = Replay(rec.emg, rec.rate_hz, rec.emg_mode)
+        rig = Rig(make_flash("emg", **cfg), Plant(PlantParams(), seed=4), replay)
+        rig.effort = demo._effort_from(rec, replay)
+        return rig
+    return make
+
+
+def test_replayed_stream_opens_and_closes_the_hand(emg_rig, split):
+    rig = emg_rig()
+    res = rig.run(rig.myo_connect_s + 30.0)
+    tel = res.telemetry
+    cmd = tel["command"].astype(int)
+    gt = demo.ground_truth(split.test, rig.replay.t0_us, tel["t_us"])
+    x_at = np.interp(tel["t_us"], res.trace["t_us"], res.trace["x_mm"])
+    changes = np.flatnonzero(np.diff(cmd))
+    assert len(changes) >= 4, "the stream should drive several open/close cycles"
+    # closed loop: after every command the tendon gets there before the next one
+    bounds = list(changes + 1) + [len(cmd)]
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        if tel["t_us"][b - 1] - tel["t_us"][a] < 3.0e6:
+            continue
+        end = x_at[b - 1]
+        assert end > 0.9 * STROKE if cmd[a] == 1 else end < 0.5, (a, cmd[a], end)
+    assert np.mean(cmd == gt) > 0.5  # sanity: commands follow the recording, not noise
+    assert res.returncode == 0
+
+
+def test_emg_timeout_releases_and_waits_for_settle_and_close(emg_rig, split):
+    rig = emg_rig()
+    rec = split.test
+    # pick the middle of the second open segment of the stream
+    opens = np.flatnonzero(np.diff((rec.intent == 1).astype(int)) == 1)
+    t_cut = rig.myo_connect_s + (opens[1] + 1) / rec.rate_hz + 3.0
+    rig.at(t_cut, lambda r: setattr(r, "myo_online", False))
+    rig.at(t_cut + 1.0, lambda r: setattr(r, "myo_online", True))
+    res = rig.run(t_cut + 8.0)
+    cut_us = t_cut * 1e6
+    tel_t = res.telemetry["t_us"]
+    last_frame = tel_t[tel_t < cut_us].max()
+    notif_before = last_frame  # frames end with the last notification that arrived
+    observable = notif_before + 100_000  # emg_timeout_ms
+    t, duty = decided(res)
+    x_cut = np.interp(cut_us, res.trace["t_us"], res.trace["x_mm"])
+    assert x_cut > 0.5 * STROKE and duty[t < cut_us][-1] >= 0  # open when the link dies
+    extend = t[(t >= observable) & (duty < 0)][0]
+    assert extend - observable <= PERIOD_US
+    fault = log_times(res, "FAULT", "EMG_TIMEOUT")
+    clear = [c for c in log_times(res, "CLEAR", "EMG_TIMEOUT") if c > cut_us]
+    assert any(abs(f - observable) <= 2 * PERIOD_US for f in fault)
+    assert clear and clear[0] >= (t_cut + 1.0) * 1e6 + 500_000 - 20_000  # settle time
+    armed = [a for a in log_times(res, "ARMED", "resuming") if a > clear[0]]
+    assert armed, "EMG control resumed"
+    # it resumed on a CLOSE command, never straight into an open
+    tel = res.telemetry
+    k = np.searchsorted(tel["t_us"], armed[0])
+    assert tel["command"][max(k - 1, 0)] == 0
+
+
+def test_corrupt_payloads_are_dropped_counted_and_never_move(emg_rig, make_flash, split):
+    rec = split.test
+    rig = Rig(make_flash("emg"), Plant(PlantParams(), seed=5), None)
+    for k in range(300):  # only garbage arrives: truncated, oversize, empty
+        rig.inject(0.5 + k * 0.01, k % 4, bytes([7] * (0, 5, 15, 17, 20)[k % 5]))
+    res = rig.run(4.0)
+    assert res.returncode == 0
+    assert [ln for ln in res.console if ln.split()[2:3] == ["BAD_PAYLOAD"]]
+    assert res.trace["duty"].max() <= 0
+    assert res.trace["x_mm"].max() < 0.1
+    assert len(res.telemetry) == 0  # no frame was made from garbage
+    del rec
+
+
+def test_missing_model_means_button_only_and_no_motion(make_flash, split):
+    rec = split.test
+    rig = Rig(make_flash("emg", with_package=False), Plant(PlantParams(), seed=6),
+              Replay(rec.emg, rec.rate_hz, rec.emg_mode))
+    res = rig.run(12.0)
+    assert any("model refused: no model package" in ln for ln in res.console)
+    assert res.trace["duty"].max() <= 0
+    assert (res.telemetry["faults"].astype(int) & faults.MODEL).all()
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate", "truncate-consistent"])
+def test_corrupt_model_refused(make_flash, package, tmp_path, damage, split):
+    bad = tmp_path / "badpkg"
+    bad.mkdir()
+    blob = (package / "model.mpy").read_bytes()
+    manifest = json.loads((package / "manifest.json").read_text())
+    if damage == "flip":
+        blob = blob[:100] + bytes([blob[100] ^ 0xFF]) + blob[101:]
+    else:
+        blob = blob[: len(blob) // 2]
+    if damage == "truncate-consistent":  # checksum matches: the import itself must fail
+        import hashlib
+        manifest["files"]["model.mpy"] = {"bytes": len(blob),
+                                          "sha256": hashlib.sha256(blob).hexdigest()}
+    (bad / "model.mpy").write_bytes(blob)
+    (bad / "manifest.json").write_text(json.dumps(manifest))
+    rec = split.test
+    rig = Rig(make_flash("emg", with_package=bad), Plant(PlantParams(), seed=7),
+              Replay(rec.emg, rec.rate_hz, rec.emg_mode))
+    res = rig.run(8.0)
+    refused = [ln for ln in res.console if "model refused" in ln]
+    assert refused, res.console[:10]
+    if damage == "truncate-consistent":
+        assert "import failed" in refused[0] or "self-test failed" in refused[0]
+    else:
+        assert "checksum" in refused[0]
+    assert res.trace["duty"].max() <= 0
+    assert res.returncode == 0
+
+
+@pytest.mark.parametrize("profile", ["esp32s3"])
+def test_heap_peak_reported_within_budget(emg_rig, profile):
+    rig = emg_rig()
+    res = rig.run(rig.myo_connect_s + 20.0)
+    budget = profiles.PROFILES[profile]["heap"]
+    assert res.heap_peak is not None and res.heap_peak > 0
+    assert res.heap_peak <= budget
+    assert res.heap_hw <= budget
+    assert not any("MemoryError" in ln for ln in res.console)
+
+
+def test_heap_over_budget_is_caught(emg_rig):
+    """The same run in a heap too small for app + model must fail loudly, not pass."""
+    rig = emg_rig()
+    rig.heap = "48K"
+    with pytest.raises(RigError, match="MemoryError"):
+        rig.run(3.0)
