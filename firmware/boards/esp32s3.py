@@ -9,10 +9,11 @@ import time
 
 import machine
 import neopixel
-from core import status
-from drivers.hx711 import HX711
 from machine import PWM, Encoder, Pin
 from micropython import const
+
+from core import status
+from drivers.hx711 import HX711
 
 # GPIO numbers. Avoided: strapping pins 0/3/45/46, USB 19/20, flash and octal PSRAM 26..37.
 # Swap MOTOR_IN1/MOTOR_IN2 if positive duty extends instead of retracting, and ENC_A/ENC_B

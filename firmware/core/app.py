@@ -54,7 +54,8 @@ class App:
         self._s1 = array("l", [0] * myo.CHANNELS)
         self._s2 = array("l", [0] * myo.CHANNELS)
         self.emg_mode = cfg["emg_mode"]
-        self.envelope = RawEnvelope(cfg["envelope_window"]) if self.emg_mode == myo.EMG_RAW else None
+        raw = self.emg_mode == myo.EMG_RAW
+        self.envelope = RawEnvelope(cfg["envelope_window"]) if raw else None
         self.bad_payloads = 0
         self.frames = 0
         self._last_frame = None

@@ -3,10 +3,9 @@
 Any problem (missing, truncated, corrupt, unknown format, wrong feature spec) raises
 ModelError with a reason; the caller records a MODEL fault and runs button-only.
 """
-import sys
-
 import hashlib
 import json
+import sys
 
 from core.config import _join
 
@@ -50,7 +49,8 @@ def load(root, emg_mode):
         raise ModelError("unknown package format %r" % (manifest.get("format"),))
     spec = manifest.get("features") or {}
     if spec.get("emg_mode") != emg_mode:
-        raise ModelError("model wants EMG mode %r, device runs %r" % (spec.get("emg_mode"), emg_mode))
+        raise ModelError("model wants EMG mode %r, device runs %r" % (
+            spec.get("emg_mode"), emg_mode))
     files = manifest.get("files") or {}
     if "model.mpy" not in files:
         raise ModelError("manifest lists no model.mpy")

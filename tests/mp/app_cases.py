@@ -1,10 +1,11 @@
 """The application on a fake board: modes, bad input, faults, exceptions."""
 import os
 
+from fakeboard import FakeBoard
+
 from core import faults, myo
 from core.app import MODE_BUTTON, MODE_EMG, App
 from core.config import DEFAULTS
-from fakeboard import FakeBoard
 
 
 def _cfg(**kw):

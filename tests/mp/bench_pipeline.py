@@ -19,12 +19,13 @@ import sys
 import time
 from array import array
 
+from fakeboard import FakeBoard
+
 from core import config, intent, modelpkg, myo
 from core.app import GC_EVERY, MODE_BUTTON, MODE_EMG, App
 from core.features import RawEnvelope
 from core.ringbuf import SLOT
 from core.ticks import add
-from fakeboard import FakeBoard
 
 CHUNK = 32  # payloads per timed batch (16 feature frames)
 ticks_us = time.ticks_us
@@ -60,7 +61,7 @@ class Payloads:
         self.path = path
         self.limit = limit
         self.slots = [bytearray(SLOT) for _ in range(CHUNK)]
-        self._views = [memoryview(s)[:myo.RAW_LEN] for s in self.slots]
+        self.views = [memoryview(s)[:myo.RAW_LEN] for s in self.slots]
         self._f = None
         self._left = 0
 
@@ -74,7 +75,7 @@ class Payloads:
         """Next chunk into self.slots; returns how many payloads it holds (0: end)."""
         n = 0
         while n < CHUNK and self._left != 0:
-            if self._f.readinto(self._views[n]) != myo.RAW_LEN:
+            if self._f.readinto(self.views[n]) != myo.RAW_LEN:
                 self._left = 0
                 break
             n += 1
@@ -221,7 +222,7 @@ def bench_steps(name, board, mode, steps, src=None):
                 i = 0
                 if not n:
                     break
-            board.handler(done % 4, src.slots[i])  # IRQ context, outside the timing
+            board.handler(done % 4, src.views[i])  # IRQ context, outside the timing
             i += 1
         else:
             board.pressed = (done // 100) % 2 == 1  # 1 s held, 1 s released

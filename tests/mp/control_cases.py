@@ -1,9 +1,10 @@
+from fakeboard import raises
+
 from core import faults
 from core.config import DEFAULTS
 from core.pid import PID
 from core.safety import Safety
 from core.tendon import Tendon
-from fakeboard import raises
 
 
 def test_pid_no_derivative_kick_on_setpoint_step():

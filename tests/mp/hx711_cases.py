@@ -5,6 +5,7 @@
 """
 
 import micropython
+
 from drivers.hx711 import HX711
 
 _GAIN_BY_EXTRA = {1: 128, 2: 32, 3: 64}

@@ -1,6 +1,7 @@
+from fakeboard import LCG, raises
+
 from core import intent
 from core.features import RawEnvelope
-from fakeboard import LCG, raises
 
 
 def _median2(values):

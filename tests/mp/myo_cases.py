@@ -1,6 +1,7 @@
+from fakeboard import LCG
+
 from core import myo
 from core.ringbuf import SLOT, PayloadRing
-from fakeboard import LCG
 
 
 def test_raw_roundtrip_signed():

@@ -1,0 +1,246 @@
+"""Per-operation figures of the firmware, in one run: pipeline and control step inside
+MicroPython, peak heap and emulator speed from the HIL demo.
+
+    python -m hil.bench --profile esp32s3 --build build/bench
+
+Prints a table and writes BUILD/bench.json. Reports, never judges: no figure here is
+checked against a wall-clock limit (they are the unix port on this host, not the MCU).
+The heap figures are the firmware's own and are shown against the profile's budget.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from hil import demo
+from hil.emg_source import Replay
+from hil.rig import HEAPS, MICROPYTHON
+from host import train
+from host.firmware import use_firmware
+
+use_firmware()
+from core import config, myo, profiles  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+SCRIPT = ROOT / "tests" / "mp" / "bench_pipeline.py"
+FRAME_HZ = 50
+
+# what bench_pipeline.py prints, every one positive on a healthy run
+KEYS = (
+    "heap", "mpy", "payloads", "frames",
+    "frontend_us_per_payload", "intent_us_per_frame", "classify_us_per_frame",
+    "filter_us_per_frame", "intent_alloc_b_per_frame",
+    "button_steps", "button_step_us", "button_step_max_us", "button_gc_us",
+    "button_heap_peak", "button_heap_hw",
+    "emg_steps", "emg_step_us", "emg_step_max_us", "emg_frames", "emg_frame_step_us",
+    "emg_gc_us", "emg_heap_peak", "emg_heap_hw",
+    "done",
+)
+
+
+def write_payloads(rec, path: Path) -> int:
+    """The recording's Myo mode 0x03 notifications, as the emulated armband sends them,
+    16 bytes each back to back. Returns how many."""
+    if rec.emg_mode != myo.EMG_RAW:
+        raise ValueError(f"the front-end bench needs a raw (0x03) recording, got "
+                         f"{rec.emg_mode:#x}")
+    replay = Replay(rec.emg, rec.rate_hz, rec.emg_mode)
+    replay.start(0, rec.emg_mode)
+    notes = replay.due(replay.duration_us)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(b"".join(p for _, _, p in notes))
+    return len(notes)
+
+
+def stage_package(package: Path, root: Path) -> Path:
+    """A flash root whose package/ holds only what is flashed (manifest.json, model.mpy):
+    with model.py beside it MicroPython would import the source, not the bytecode."""
+    dst = root / "package"
+    shutil.rmtree(dst, ignore_errors=True)
+    dst.mkdir(parents=True)
+    for name in ("manifest.json", "model.mpy"):
+        shutil.copy2(package / name, dst / name)
+    return root
+
+
+def parse(stdout: str) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for line in stdout.splitlines():
+        key, sep, value = line.partition("=")
+        if sep and key and " " not in key:
+            out[key] = float(value)
+    return out
+
+
+def run_pipeline(image: Path, root: Path, payloads: Path, heap: str,
+                 env: dict[str, str] | None = None, timeout: float = 300) -> dict[str, float]:
+    """tests/mp/bench_pipeline.py under MicroPython on the compiled image and `root`."""
+    e = dict(os.environ)
+    e.update(env or {})
+    e["MICROPYPATH"] = os.pathsep.join([str(image), str(root / "package")])
+    proc = subprocess.run(
+        [str(MICROPYTHON), "-X", f"heapsize={heap}", str(SCRIPT), str(payloads), str(root)],
+        cwd=root, env=e, capture_output=True, text=True, timeout=timeout,
+    )
+    if proc.returncode != 0:
+        raise SystemExit(f"bench_pipeline.py failed ({proc.returncode}):\n"
+                         f"{proc.stdout[-3000:]}{proc.stderr[-3000:]}")
+    got = parse(proc.stdout)
+    missing = [k for k in KEYS if k not in got]
+    if missing:
+        raise SystemExit(f"bench_pipeline.py gave no {missing}:\n{proc.stdout[-3000:]}")
+    return got
+
+
+def offline_opens(package: Path, split: demo.Split) -> tuple[int, int]:
+    """(OPEN decisions, frames) of the same model source and frames under CPython."""
+    ns: dict = {}
+    exec(compile((package / "model.py").read_text(), "model.py", "exec"), ns)
+    manifest = json.loads((package / "manifest.json").read_text())
+    cfg = config.DEFAULTS
+    X = train.frames(split.test).X
+    window = demo.intent.window_frames(manifest["median_window_s"], FRAME_HZ)
+    cmd = demo.offline_commands(ns["score"], manifest["open_index"], X, window,
+                                manifest.get("l_open", cfg["l_open"]),
+                                manifest.get("l_close", cfg["l_close"]))
+    return int(cmd.sum()), len(cmd)
+
+
+def run(session: str, profile: str, build: Path, trees: int, depth: int, seed: int,
+        repeat: int) -> dict:
+    build.mkdir(parents=True, exist_ok=True)
+    heap = HEAPS[profile]
+    budget = profiles.PROFILES[profile]["heap"]
+
+    # 3, 4: the demo end to end (train, export, image, HIL run) on the profile's heap
+    t0 = time.perf_counter()
+    hil = demo.run(session, profile, build / "hil", trees, depth, seed)
+    t_hil = time.perf_counter() - t0
+    image, package = build / "hil" / "image", build / "hil" / "package"
+
+    # 1, 2: the demo's model.mpy and compiled image, its test stream, inside MicroPython
+    split = demo.split_session(demo.DATA / session)
+    payloads = build / "payloads.bin"
+    n_payloads = write_payloads(split.test, payloads)
+    root = stage_package(package, build / "root")
+    t0 = time.perf_counter()
+    mp = run_pipeline(image, root, payloads, heap, {"BENCH_REPEAT": str(repeat)})
+    t_mp = time.perf_counter() - t0
+    opens, frames = offline_opens(package, split)
+
+    frame_us = mp["intent_us_per_frame"] + 2 * mp["frontend_us_per_payload"]
+    period_us = 1e6 / config.DEFAULTS["control_hz"]
+    frame_period_us = 1e6 / FRAME_HZ
+    return {
+        "profile": profile,
+        "heap_size": heap,
+        "model": hil["session"],
+        "model_bytes": hil["model_bytes"],
+        "micropython": subprocess.run([str(MICROPYTHON), "-c", "import sys; print(sys.version)"],
+                                      capture_output=True, text=True).stdout.strip(),
+        "pipeline": {
+            "payloads": int(mp["payloads"]), "frames": int(mp["frames"]),
+            "payloads_written": n_payloads,
+            "opens": int(mp.get("opens", -1)), "opens_cpython": opens, "frames_cpython": frames,
+            "frontend_us_per_payload": mp["frontend_us_per_payload"],
+            "intent_us_per_frame": mp["intent_us_per_frame"],
+            "classify_us_per_frame": mp["classify_us_per_frame"],
+            "filter_us_per_frame": mp["filter_us_per_frame"],
+            "frame_total_us": frame_us,
+            "intent_alloc_b_per_frame": mp["intent_alloc_b_per_frame"],
+            "repeat": repeat,
+        },
+        "control": {k: mp[k] for k in KEYS if k.startswith(("button_", "emg_"))},
+        "hil": {
+            "heap_peak": hil["heap_peak"], "heap_hw": hil["heap_hw"], "heap_budget": budget,
+            "speed_x": hil["speed_x"], "session_s": hil["test_s"],
+            "accuracy": hil["accuracy"], "offline_agreement": hil["offline_agreement"],
+        },
+        "ratios": {
+            "frame_share": frame_us / frame_period_us,
+            "step_button_share": mp["button_step_us"] / period_us,
+            "step_emg_share": mp["emg_step_us"] / period_us,
+            "step_emg_max_share": mp["emg_step_max_us"] / period_us,
+            "heap_peak_share": hil["heap_peak"] / budget if hil["heap_peak"] else None,
+            "heap_hw_share": hil["heap_hw"] / budget if hil["heap_hw"] else None,
+        },
+        "wall_s": {"hil_demo": round(t_hil, 2), "micropython_bench": round(t_mp, 2)},
+    }
+
+
+def _pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f} %"
+
+
+def table(r: dict) -> str:
+    p, c, h, q = r["pipeline"], r["control"], r["hil"], r["ratios"]
+    rows = [
+        ("pipeline (MicroPython, -X heapsize=%s, %d frames, best of %d)"
+         % (r["heap_size"], p["frames"], p["repeat"]), "", ""),
+        ("  front end: decode_raw + 2x RawEnvelope.push", f"{p['frontend_us_per_payload']:.1f}",
+         "us/notification"),
+        ("  Intent.step (classifier + median + thresholds)", f"{p['intent_us_per_frame']:.1f}",
+         "us/frame"),
+        ("    of which classifier (Classifier.p_open)", f"{p['classify_us_per_frame']:.1f}",
+         "us/frame"),
+        ("    of which median filter + thresholds", f"{p['filter_us_per_frame']:.1f}",
+         "us/frame"),
+        ("  per frame total (Intent.step + 2 notifications)", f"{p['frame_total_us']:.1f}",
+         "us/frame"),
+        ("  Intent.step allocation", f"{p['intent_alloc_b_per_frame']:.0f}", "B/frame"),
+        ("control step App.step(now), FakeBoard", "", ""),
+        ("  button mode, no model, load cell answering", f"{c['button_step_us']:.1f}",
+         f"us/step (max {c['button_step_max_us']:.0f})"),
+        ("  EMG mode, real model, 1 notification/step", f"{c['emg_step_us']:.1f}",
+         f"us/step (max {c['emg_step_max_us']:.0f})"),
+        ("    steps that completed a frame", f"{c['emg_frame_step_us']:.1f}", "us/step"),
+        ("  housekeeping gc.collect every 100 steps (EMG)", f"{c['emg_gc_us']:.0f}",
+         "us/collection"),
+        ("HIL demo (%s, %s heap budget)" % (r["profile"], f"{h['heap_budget']} B"), "", ""),
+        ("  heap live peak after collect", f"{h['heap_peak']}", f"B ({_pct(q['heap_peak_share'])})"),
+        ("  heap high water before collect", f"{h['heap_hw']}", f"B ({_pct(q['heap_hw_share'])})"),
+        ("  emulator speed, %.1f s session" % h["session_s"], f"{h['speed_x']}",
+         "x real time"),
+    ]
+    w = max(len(a) for a, _, _ in rows)
+    lines = [f"{a:<{w}}  {b:>9}  {u}".rstrip() for a, b, u in rows]
+    lines.append(
+        f"summary: frame {p['frame_total_us']:.0f} us = {_pct(q['frame_share'])} of the 20 ms "
+        f"frame period; EMG control step {c['emg_step_us']:.0f} us = "
+        f"{_pct(q['step_emg_share'])} of the 10 ms period (button {_pct(q['step_button_share'])}, "
+        f"worst EMG step {_pct(q['step_emg_max_share'])}); heap peak "
+        f"{_pct(q['heap_peak_share'])} of budget; emulator {h['speed_x']}x real time")
+    if p["opens"] != p["opens_cpython"] or p["frames"] != p["frames_cpython"]:
+        lines.append(f"warning: MicroPython decided OPEN on {p['opens']}/{p['frames']} frames, "
+                     f"CPython on {p['opens_cpython']}/{p['frames_cpython']}")
+    lines.append("(unix-port MicroPython on this host, not the MCU; figures, not limits)")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--session", default="12345-1", help="myo-readings session folder")
+    ap.add_argument("--profile", default="esp32s3", choices=sorted(profiles.PROFILES))
+    ap.add_argument("--build", type=Path, default=Path("build/bench"))
+    ap.add_argument("--trees", type=int, default=10)
+    ap.add_argument("--depth", type=int, default=8)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeat", type=int, default=3, help="passes over the test frames")
+    args = ap.parse_args(argv)
+    r = run(args.session, args.profile, args.build, args.trees, args.depth, args.seed,
+            args.repeat)
+    print(table(r))
+    (args.build / "bench.json").write_text(json.dumps(r, indent=1))
+    print(f"wrote {args.build / 'bench.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
