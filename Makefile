@@ -6,7 +6,7 @@ BUILD   ?= build
 SESSION ?= 12345-1
 PROFILE ?= esp32s3
 
-.PHONY: setup demo test bench lint typecheck flash run clean
+.PHONY: setup demo test bench lint typecheck clean
 
 setup: $(STAMP)
 

@@ -38,9 +38,8 @@ KEYS = (
     "frontend_us_per_payload", "intent_us_per_frame", "classify_us_per_frame",
     "filter_us_per_frame", "intent_alloc_b_per_frame",
     "button_steps", "button_step_us", "button_step_max_us", "button_gc_us",
-    "button_heap_peak", "button_heap_hw",
     "emg_steps", "emg_step_us", "emg_step_max_us", "emg_frames", "emg_frame_step_us",
-    "emg_gc_us", "emg_heap_peak", "emg_heap_hw",
+    "emg_gc_us",
     "done",
 )
 
@@ -82,6 +81,7 @@ def parse(stdout: str) -> dict[str, float]:
 def run_pipeline(image: Path, root: Path, payloads: Path, heap: str,
                  env: dict[str, str] | None = None, timeout: float = 300) -> dict[str, float]:
     """tests/mp/bench_pipeline.py under MicroPython on the compiled image and `root`."""
+    image, root, payloads = image.resolve(), root.resolve(), payloads.resolve()
     e = dict(os.environ)
     e.update(env or {})
     e["MICROPYPATH"] = os.pathsep.join([str(image), str(root / "package")])
@@ -182,8 +182,8 @@ def _pct(x: float | None) -> str:
 def table(r: dict) -> str:
     p, c, h, q = r["pipeline"], r["control"], r["hil"], r["ratios"]
     rows = [
-        ("pipeline (MicroPython, -X heapsize=%s, %d frames, best of %d)"
-         % (r["heap_size"], p["frames"], p["repeat"]), "", ""),
+        (f"pipeline (MicroPython, -X heapsize={r['heap_size']}, {p['frames']} frames, "
+         f"best of {p['repeat']})", "", ""),
         ("  front end: decode_raw + 2x RawEnvelope.push", f"{p['frontend_us_per_payload']:.1f}",
          "us/notification"),
         ("  Intent.step (classifier + median + thresholds)", f"{p['intent_us_per_frame']:.1f}",
@@ -195,7 +195,8 @@ def table(r: dict) -> str:
         ("  per frame total (Intent.step + 2 notifications)", f"{p['frame_total_us']:.1f}",
          "us/frame"),
         ("  Intent.step allocation", f"{p['intent_alloc_b_per_frame']:.0f}", "B/frame"),
-        ("control step App.step(now), FakeBoard", "", ""),
+        (f"control step App.step(now), FakeBoard ({c['button_steps']:.0f} / "
+         f"{c['emg_steps']:.0f} steps after 1 s warm-up)", "", ""),
         ("  button mode, no model, load cell answering", f"{c['button_step_us']:.1f}",
          f"us/step (max {c['button_step_max_us']:.0f})"),
         ("  EMG mode, real model, 1 notification/step", f"{c['emg_step_us']:.1f}",
@@ -203,14 +204,16 @@ def table(r: dict) -> str:
         ("    steps that completed a frame", f"{c['emg_frame_step_us']:.1f}", "us/step"),
         ("  housekeeping gc.collect every 100 steps (EMG)", f"{c['emg_gc_us']:.0f}",
          "us/collection"),
-        ("HIL demo (%s, %s heap budget)" % (r["profile"], f"{h['heap_budget']} B"), "", ""),
-        ("  heap live peak after collect", f"{h['heap_peak']}", f"B ({_pct(q['heap_peak_share'])})"),
-        ("  heap high water before collect", f"{h['heap_hw']}", f"B ({_pct(q['heap_hw_share'])})"),
-        ("  emulator speed, %.1f s session" % h["session_s"], f"{h['speed_x']}",
+        (f"HIL demo ({r['profile']}, {h['heap_budget']} B heap budget)", "", ""),
+        ("  heap live peak after collect", f"{h['heap_peak']}",
+         f"B ({_pct(q['heap_peak_share'])})"),
+        ("  heap high water before collect", f"{h['heap_hw']}",
+         f"B ({_pct(q['heap_hw_share'])})"),
+        (f"  emulator speed, {h['session_s']:.1f} s session", f"{h['speed_x']}",
          "x real time"),
     ]
-    w = max(len(a) for a, _, _ in rows)
-    lines = [f"{a:<{w}}  {b:>9}  {u}".rstrip() for a, b, u in rows]
+    w = max(len(a) for a, b, _ in rows if b)
+    lines = [f"{a:<{w}}  {b:>9}  {u}" if b else a for a, b, u in rows]
     lines.append(
         f"summary: frame {p['frame_total_us']:.0f} us = {_pct(q['frame_share'])} of the 20 ms "
         f"frame period; EMG control step {c['emg_step_us']:.0f} us = "

@@ -1,10 +1,11 @@
-"""Firmware core modules: every case under CPython, then the same files under MicroPython."""
+"""Firmware core and driver modules: every case under CPython, then the same files under
+the MicroPython unix port (192 KiB heap)."""
 
 import pytest
 
 from tests.mpcases import MICROPYTHON, cases, run_case, run_micropython
 
-MODULES = ["myo_cases", "intent_cases", "control_cases", "app_cases"]
+MODULES = ["myo_cases", "intent_cases", "control_cases", "app_cases", "hx711_cases"]
 PAIRS = [(m, n) for m in MODULES for n in cases(m)]
 
 

@@ -6,8 +6,9 @@ PAYLOADS (or $BENCH_PAYLOADS) is a file of Myo mode 0x03 notifications, 16 bytes
 (two 200 Hz samples of 8 int8), in arrival order. ROOT (or $BENCH_ROOT) is a flash folder
 whose package/ holds manifest.json and model.mpy, loaded with core.modelpkg as the device
 does. Knobs: $BENCH_REPEAT passes over the file for the pipeline figures (best pass
-reported, default 3), $BENCH_LIMIT payloads per pass (default all), $BENCH_STEPS control
-steps per App run (default: one per payload, as at 100 notifications/s and 100 Hz).
+reported, default 3), $BENCH_LIMIT payloads per pass (default all), $BENCH_STEPS counted
+control steps per App run (button default 3000; EMG default one per payload left, as at
+100 notifications/s and 100 Hz), $BENCH_WARMUP uncounted steps first (default 100).
 
 Prints one `key=value` line per figure; times are microseconds from time.ticks_us. Only
 the measured calls sit between the two ticks; reading the file, filling buffers and
@@ -197,8 +198,11 @@ def _fresh_root(root):
     return root
 
 
-def bench_steps(name, board, mode, steps, src=None):
-    """App.step(now) on the fake board; payloads (if any) reach the handler between steps."""
+def bench_steps(name, board, mode, steps, warmup, src=None):
+    """App.step(now) on the fake board; payloads (if any) reach the handler between steps.
+
+    The first `warmup` steps (boot: load cell silent until tared, EMG filter filling) run
+    but are not counted."""
     cfg = dict(config.DEFAULTS)
     cfg["mode"] = "emg" if mode == MODE_EMG else "button"
     app = App(board, cfg)
@@ -211,7 +215,7 @@ def bench_steps(name, board, mode, steps, src=None):
     total = worst = frame_total = 0
     frame_steps = 0
     gc_total = gcs = 0
-    done = 0
+    done = -warmup
     n = i = 0
     if src is not None:
         src.rewind()
@@ -222,44 +226,44 @@ def bench_steps(name, board, mode, steps, src=None):
                 i = 0
                 if not n:
                     break
-            board.handler(done % 4, src.views[i])  # IRQ context, outside the timing
+            board.handler(app.steps % 4, src.views[i])  # IRQ context, outside the timing
             i += 1
         else:
-            board.pressed = (done // 100) % 2 == 1  # 1 s held, 1 s released
+            board.pressed = (app.steps // 100) % 2 == 1  # 1 s held, 1 s released
         now = board.ticks_us()
         frames0 = app.frames
         t0 = ticks_us()
         app.step(now)
         dt = ticks_diff(ticks_us(), t0)
-        total += dt
-        if dt > worst:
-            worst = dt
-        if app.frames != frames0:
-            frame_total += dt
-            frame_steps += 1
+        if done >= 0:
+            total += dt
+            if dt > worst:
+                worst = dt
+            if app.frames != frames0:
+                frame_total += dt
+                frame_steps += 1
         app.steps += 1
         done += 1
         if app.steps % GC_EVERY == 0:
             t0 = ticks_us()
             app.housekeeping()
-            gc_total += ticks_diff(ticks_us(), t0)
-            gcs += 1
+            if done > 0:
+                gc_total += ticks_diff(ticks_us(), t0)
+                gcs += 1
         board.duties.clear()
         board.records.clear()
         board.sleep_until(add(now, period))
     if src is not None:
         src.close()
-    if not done:
-        raise SystemExit("%s: no control steps ran" % name)
+    if done <= 0:
+        raise SystemExit("%s: no control steps counted (%d warm-up)" % (name, warmup))
     emit(name + "_steps", done)
     emit(name + "_step_us", total / done)
     emit(name + "_step_max_us", worst)
     if mode == MODE_EMG:
-        emit(name + "_frames", app.frames)
+        emit(name + "_frames", frame_steps)
         emit(name + "_frame_step_us", frame_total / frame_steps if frame_steps else 0.0)
     emit(name + "_gc_us", gc_total / gcs if gcs else 0.0)
-    emit(name + "_heap_peak", app.heap_peak)
-    emit(name + "_heap_hw", app.heap_hw)
 
 
 def main():
@@ -274,11 +278,12 @@ def main():
     bench_pipeline(src, root, repeat)
     gc.collect()
     steps = _int_env("BENCH_STEPS", -1)
+    warmup = _int_env("BENCH_WARMUP", 100)
     bench_steps("button", FakeBoard(_fresh_root(root + "/nomodel")), MODE_BUTTON,
-                steps if steps > 0 else 3000)
+                steps if steps > 0 else 3000, warmup)
     gc.collect()
     bench_steps("emg", FakeBoard(_fresh_root(root)), MODE_EMG,
-                steps if steps > 0 else 1 << 29, src)
+                steps if steps > 0 else 1 << 29, warmup, src)
     print("done=1")
 
 

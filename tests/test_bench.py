@@ -1,0 +1,54 @@
+"""tests/mp/bench_pipeline.py under MicroPython on a tiny synthetic model and stream: the
+output parses and every figure is there and positive. No timing bound is checked."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from codegen.export import export_forest
+from hil import bench
+from hil.rig import MICROPYTHON
+from host import train
+from host.flash import build_image
+
+PAYLOADS = 240  # 480 raw samples -> 111 feature frames
+
+
+def _tiny_package(out):
+    rng = np.random.default_rng(7)
+    X = rng.integers(0, 5121, size=(200, 8))
+    y = (X[:, 0] + X[:, 3] > 5120).astype(int)
+    data = train.Frames(X=X, y=y, t_s=np.arange(200) / 50.0, emg_mode=0x03)
+    model = train.train_forest(data, n_estimators=2, max_depth=3, seed=0)
+    return export_forest(model, out, model_id="bench-tiny", extra_manifest={
+        "features": {"emg_mode": 0x03, "rate_hz": 50, "channels": list(range(8)),
+                     "envelope_window": 40},
+    })
+
+
+def test_bench_pipeline_reports_every_figure(tmp_path) -> None:
+    assert MICROPYTHON.exists(), f"no MicroPython unix port at {MICROPYTHON}"
+    image = build_image("emu", tmp_path / "image")
+    pkg = _tiny_package(tmp_path / "package")
+    root = bench.stage_package(pkg.dir, tmp_path / "root")
+    assert not (root / "package" / "model.py").exists()
+    payloads = tmp_path / "payloads.bin"
+    rng = np.random.default_rng(1)
+    payloads.write_bytes(rng.integers(0, 256, size=PAYLOADS * 16, dtype=np.uint8).tobytes())
+
+    got = bench.run_pipeline(image, root, payloads, "96K", {
+        "BENCH_REPEAT": "1", "BENCH_STEPS": "100", "BENCH_WARMUP": "20"}, timeout=120)
+
+    for key in bench.KEYS:
+        assert key in got, key
+        assert got[key] > 0, (key, got[key])
+    assert got["mpy"] == 1  # the compiled image, not firmware/ source
+    assert 80 * 1024 < got["heap"] <= 96 * 1024  # usable part of the 96K heap
+    assert got["payloads"] == PAYLOADS
+    assert got["frames"] == (2 * PAYLOADS - 40) // 4 + 1
+    assert got["button_steps"] == 100 and got["emg_steps"] == 100
+    assert 0 <= got["opens"] <= got["frames"]
+
+
+def test_parse_ignores_other_lines() -> None:
+    assert bench.parse("MODEL loaded x\na=1\nb=2.5\nnot a line=3\n") == {"a": 1.0, "b": 2.5}
