@@ -94,6 +94,8 @@ def run_pipeline(image: Path, root: Path, payloads: Path, heap: str,
                          f"{proc.stdout[-3000:]}{proc.stderr[-3000:]}")
     got = parse(proc.stdout)
     missing = [k for k in KEYS if k not in got]
+    if got.get("emg_refused"):  # the EMG app refused the model: no EMG step figures
+        missing = [k for k in missing if not k.startswith("emg_")]
     if missing:
         raise SystemExit(f"bench_pipeline.py gave no {missing}:\n{proc.stdout[-3000:]}")
     return got
@@ -111,6 +113,14 @@ def offline_opens(package: Path, split: demo.Split) -> tuple[int, int]:
                                 manifest.get("l_open", cfg["l_open"]),
                                 manifest.get("l_close", cfg["l_close"]))
     return int(cmd.sum()), len(cmd)
+
+
+def model_refusal(flash: Path) -> str | None:
+    """The firmware's reason for refusing the model, from a flash root's event log."""
+    log = flash / "events.log"
+    lines = log.read_text().splitlines() if log.exists() else []
+    refused = [ln.split("model refused: ", 1)[1] for ln in lines if "model refused" in ln]
+    return refused[-1] if refused else None
 
 
 def run(session: str, profile: str, build: Path, trees: int, depth: int, seed: int,
@@ -157,8 +167,10 @@ def run(session: str, profile: str, build: Path, trees: int, depth: int, seed: i
             "intent_alloc_b_per_frame": mp["intent_alloc_b_per_frame"],
             "repeat": repeat,
         },
-        "control": {k: mp[k] for k in KEYS if k.startswith(("button_", "emg_"))},
+        "control": {k: mp.get(k) for k in KEYS if k.startswith(("button_", "emg_"))},
+        "emg_app_refused": model_refusal(root) if mp.get("emg_refused") else None,
         "hil": {
+            "model_refused": model_refusal(build / "hil" / "flash"),
             "heap_peak": hil["heap_peak"], "heap_hw": hil["heap_hw"], "heap_budget": budget,
             "speed_x": hil["speed_x"], "session_s": hil["test_s"],
             "accuracy": hil["accuracy"], "offline_agreement": hil["offline_agreement"],
@@ -166,13 +178,21 @@ def run(session: str, profile: str, build: Path, trees: int, depth: int, seed: i
         "ratios": {
             "frame_share": frame_us / frame_period_us,
             "step_button_share": mp["button_step_us"] / period_us,
-            "step_emg_share": mp["emg_step_us"] / period_us,
-            "step_emg_max_share": mp["emg_step_max_us"] / period_us,
+            "step_emg_share": _share(mp.get("emg_step_us"), period_us),
+            "step_emg_max_share": _share(mp.get("emg_step_max_us"), period_us),
             "heap_peak_share": hil["heap_peak"] / budget if hil["heap_peak"] else None,
             "heap_hw_share": hil["heap_hw"] / budget if hil["heap_hw"] else None,
         },
         "wall_s": {"hil_demo": round(t_hil, 2), "micropython_bench": round(t_mp, 2)},
     }
+
+
+def _share(x: float | None, of: float) -> float | None:
+    return None if x is None else x / of
+
+
+def _num(x: float | None, fmt: str) -> str:
+    return "n/a" if x is None else format(x, fmt)
 
 
 def _pct(x: float | None) -> str:
@@ -195,14 +215,15 @@ def table(r: dict) -> str:
         ("  per frame total (Intent.step + 2 notifications)", f"{p['frame_total_us']:.1f}",
          "us/frame"),
         ("  Intent.step allocation", f"{p['intent_alloc_b_per_frame']:.0f}", "B/frame"),
-        (f"control step App.step(now), FakeBoard ({c['button_steps']:.0f} / "
-         f"{c['emg_steps']:.0f} steps after 1 s warm-up)", "", ""),
-        ("  button mode, no model, load cell answering", f"{c['button_step_us']:.1f}",
-         f"us/step (max {c['button_step_max_us']:.0f})"),
-        ("  EMG mode, real model, 1 notification/step", f"{c['emg_step_us']:.1f}",
-         f"us/step (max {c['emg_step_max_us']:.0f})"),
-        ("    steps that completed a frame", f"{c['emg_frame_step_us']:.1f}", "us/step"),
-        ("  housekeeping gc.collect every 100 steps (EMG)", f"{c['emg_gc_us']:.0f}",
+        (f"control step App.step(now), FakeBoard ({_num(c['button_steps'], '.0f')} / "
+         f"{_num(c['emg_steps'], '.0f')} steps after 1 s warm-up)", "", ""),
+        ("  button mode, no model, load cell answering", _num(c["button_step_us"], ".1f"),
+         f"us/step (max {_num(c['button_step_max_us'], '.0f')})"),
+        ("  EMG mode, real model, 1 notification/step", _num(c["emg_step_us"], ".1f"),
+         f"us/step (max {_num(c['emg_step_max_us'], '.0f')})"
+         + (f"; app refused the model: {r['emg_app_refused']}" if r["emg_app_refused"] else "")),
+        ("    steps that completed a frame", _num(c["emg_frame_step_us"], ".1f"), "us/step"),
+        ("  housekeeping gc.collect every 100 steps (EMG)", _num(c["emg_gc_us"], ".0f"),
          "us/collection"),
         (f"HIL demo ({r['profile']}, {h['heap_budget']} B heap budget)", "", ""),
         ("  heap live peak after collect", f"{h['heap_peak']}",
@@ -211,12 +232,14 @@ def table(r: dict) -> str:
          f"B ({_pct(q['heap_hw_share'])})"),
         (f"  emulator speed, {h['session_s']:.1f} s session", f"{h['speed_x']}",
          "x real time"),
+        ("  model in the HIL firmware", "refused" if h["model_refused"] else "loaded",
+         h["model_refused"] or f"(accuracy {100 * h['accuracy']:.1f} %)"),
     ]
     w = max(len(a) for a, b, _ in rows if b)
     lines = [f"{a:<{w}}  {b:>9}  {u}" if b else a for a, b, u in rows]
     lines.append(
         f"summary: frame {p['frame_total_us']:.0f} us = {_pct(q['frame_share'])} of the 20 ms "
-        f"frame period; EMG control step {c['emg_step_us']:.0f} us = "
+        f"frame period; EMG control step {_num(c['emg_step_us'], '.0f')} us = "
         f"{_pct(q['step_emg_share'])} of the 10 ms period (button {_pct(q['step_button_share'])}, "
         f"worst EMG step {_pct(q['step_emg_max_share'])}); heap peak "
         f"{_pct(q['heap_peak_share'])} of budget; emulator {h['speed_x']}x real time")

@@ -138,10 +138,11 @@ class App:
             self._note(faults.RING_OVERFLOW, "%d payloads dropped" % ring.dropped)
             ring.dropped = 0
         while True:
-            got = ring.get(slot)
-            if got is None:
+            n = ring.get(slot)
+            if n < 0:
                 return
-            n, char, t = got
+            char = ring.char
+            t = ring.t
             if self.envelope is not None:
                 err = myo.decode_raw(slot, n, self._s1, self._s2)
                 if not err:

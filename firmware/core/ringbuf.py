@@ -22,6 +22,8 @@ class PayloadRing:
         self._tail = 0  # next read
         self._count = 0
         self.dropped = 0
+        self.char = 0
+        self.t = 0
 
     def put(self, char, data, t):
         """IRQ context: copy one payload in. Oversize payloads keep their true length."""
@@ -47,20 +49,23 @@ class PayloadRing:
     def get(self, out):
         """Move the oldest payload into `out` (a bytearray of SLOT bytes).
 
-        Returns (length, char, t) or None when empty. A length above SLOT marks an
+        Returns its length, or -1 when empty; its characteristic and arrival tick are left
+        in self.char and self.t (no tuple per payload). A length above SLOT marks an
         oversize payload whose tail was not kept.
         """
         if self._count == 0:
-            return None
+            return -1
         i = self._tail
         base = i * SLOT
         n = self._len[i]
         m = n if n < SLOT else SLOT
         for k in range(m):
             out[k] = self._buf[base + k]
+        self.char = self._char[i]
+        self.t = self._t[i]
         self._tail = (i + 1) % self._n
         self._count -= 1
-        return n, self._char[i], self._t[i]
+        return n
 
     def clear(self):
         self._head = self._tail = self._count = 0

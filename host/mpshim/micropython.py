@@ -19,3 +19,11 @@ def viper(func):
 
 def mem_peak() -> int:
     return 0
+
+
+def heap_lock() -> int:
+    return 0
+
+
+def heap_unlock() -> int:
+    return 0

@@ -199,3 +199,25 @@ def test_emg_resumes_only_after_close_intent_then_opens():
     app.run(until=app.steps + 50)  # frames stopped at 3 s: timeout within 100 ms
     assert app.safety.active & faults.EMG_TIMEOUT
     assert b.duty <= 0
+
+
+def test_host_commanded_tendon_and_rearm_only_after_host_releases():
+    b = FakeBoard(_fresh("host"))
+    app = App(b, _cfg(mode="host"))
+    _boot(app, b, 1000)
+    app.host_fraction = 0.5
+    app.run(until=app.steps + 200)
+    assert abs(b.x - 10.0) < 0.3, b.x
+    b.loadcell.value = 0x7FFFFF  # saturated conversion: range fault
+    app.run(until=app.steps + 1)
+    assert b.duty <= 0
+    b.loadcell.value = None
+    app.run(until=app.steps + 200)
+    assert not app.safety.safe() and not app.armed  # host still asks 0.5: wait
+    assert b.x < 0.5
+    app.host_fraction = 0.0
+    app.run(until=app.steps + 2)
+    assert app.armed
+    app.host_fraction = 0.25
+    app.run(until=app.steps + 150)
+    assert abs(b.x - 5.0) < 0.3, b.x

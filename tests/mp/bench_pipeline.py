@@ -12,7 +12,9 @@ control steps per App run (button default 3000; EMG default one per payload left
 
 Prints one `key=value` line per figure; times are microseconds from time.ticks_us. Only
 the measured calls sit between the two ticks; reading the file, filling buffers and
-collecting garbage happen outside them.
+explicit collections happen outside them (collections the calls trigger themselves, when
+the heap fills, are inside). If the EMG app refuses the model (it may not fit a small heap
+beside the app) the EMG step figures are replaced by `emg_refused=1` and `# ` log lines.
 """
 import gc
 import os
@@ -116,6 +118,7 @@ def bench_pipeline(src, root, repeat):
         fx = RawEnvelope(fe.window)
         it.reset()
         filt = intent.Intent(clf, it.filter.size, it.thresholds.l_open, it.thresholds.l_close)
+        probe = intent.Intent(clf, it.filter.size, it.thresholds.l_open, it.thresholds.l_close)
         t_fe = t_it = t_clf = t_filt = 0
         n_pay = n_frames = opens = 0
         src.rewind()
@@ -145,14 +148,16 @@ def bench_pipeline(src, root, repeat):
             if not m:
                 continue
             gc.collect()
-            a0 = gc.mem_alloc()
             t0 = ticks_us()
             for i in range(m):
                 opens += it.step(frames[i])
             t_it += ticks_diff(ticks_us(), t0)
-            a1 = gc.mem_alloc()
-            if rep == 0 and a1 >= a0:  # below: a collection ran inside, no figure
-                alloc += a1 - a0
+            if rep == 0:  # bytes each step allocates: one step at a time on a clean heap
+                for i in range(m):
+                    gc.collect()
+                    a0 = gc.mem_alloc()
+                    probe.step(frames[i])
+                    alloc += gc.mem_alloc() - a0
                 alloc_frames += m
             gc.collect()
             t0 = ticks_us()
@@ -206,8 +211,11 @@ def bench_steps(name, board, mode, steps, warmup, src=None):
     cfg = dict(config.DEFAULTS)
     cfg["mode"] = "emg" if mode == MODE_EMG else "button"
     app = App(board, cfg)
-    if app.mode != mode:
-        raise SystemExit("%s: app came up in mode %d (model refused?)" % (name, app.mode))
+    if app.mode != mode:  # e.g. the model does not fit this heap beside the app
+        for line in board.logged("MODEL"):
+            print("# " + line)
+        emit(name + "_refused", 1)
+        return
     app.start()
     app.started = True
     app.housekeeping()

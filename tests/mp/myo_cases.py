@@ -40,22 +40,20 @@ def test_ring_fifo_and_overflow_drops_oldest():
         r.put(i % 4, bytes([i] * 16), 1000 + i)
     assert r.dropped == 2
     assert len(r) == 4
-    got = r.get(out)
-    assert got == (16, 2, 1002) and out[0] == 2
+    assert r.get(out) == 16 and (r.char, r.t) == (2, 1002) and out[0] == 2
     for i in (3, 4, 5):
-        n, char, t = r.get(out)
-        assert out[15] == i and t == 1000 + i
-    assert r.get(out) is None
+        assert r.get(out) == 16
+        assert out[15] == i and r.t == 1000 + i
+    assert r.get(out) == -1
 
 
 def test_ring_keeps_true_length_of_oversize():
     r = PayloadRing(2)
     out = bytearray(SLOT)
     r.put(0, bytes(40), 5)
-    n, char, t = r.get(out)
-    assert n == 40
+    assert r.get(out) == 40
     r.put(0, bytes(300), 6)
-    assert r.get(out)[0] == 255
+    assert r.get(out) == 255
 
 
 def test_random_payloads_never_raise():
