@@ -1,11 +1,19 @@
-"""Export a fitted binary RandomForestClassifier as a MicroPython package.
+"""Export a fitted binary RandomForestClassifier as a verified model package for a board.
 
-    out_dir/model.py       m2cgen's source, kept on the host for reference (never flashed)
-    out_dir/model.mpy      mpy-cross bytecode: what the device imports (`model.score(x)`)
-    out_dir/manifest.json  what the model is and how to check the files
+    out_dir/model.py       m2cgen's source, kept on the host as the reference (never flashed)
+    out_dir/model.mpy      backend "m2cgen": mpy-cross bytecode the device imports
+    out_dir/forest.bin     backend "compact": flat arrays for core.forest (codegen/compact.py)
+    out_dir/manifest.json  what the model is, what it expects, how to check every file
 
-`model.score(x)` takes a list of ints (one per feature) and returns the class-probability
-list in `classes_` order; `manifest["open_index"]` says which entry is OPEN (label 1).
+Either way the device gets `score(x)`: a list of ints (one per feature) in, the class
+probabilities in `classes_` order out; `manifest["open_index"]` says which entry is OPEN.
+
+Backend choice (`backend="auto"`): m2cgen's .mpy wherever it fits the profile's budgets
+(codegen/budget.py, measured in the MicroPython unix port), else the compact forest; a model
+neither fits is refused with the numbers. Given frames (`verify_X`), export also checks the
+shipped backend against scikit-learn on every one of them, run by MicroPython: the same
+decisions and probabilities within 1e-6 (compact: also bit-equal to its host walk, and no
+decision changed in single precision), and refuses a model that fails.
 
 The source is m2cgen's, unmodified: it already runs under MicroPython (`add_vectors` is
 `[sum(i) for i in zip(v1, v2)]`; zip and sum over tuples exist there) and adds the tree
@@ -33,15 +41,28 @@ from sklearn.ensemble import RandomForestClassifier
 from sklearn.exceptions import NotFittedError
 from sklearn.utils.validation import check_is_fitted
 
+from codegen import budget, compact
 from codegen.errors import CodegenError
+from codegen.measure import compact_loader, m2cgen_loader, predict
 from codegen.mpy import compile_mpy, mpy_cross_version
+from host.firmware import use_firmware
 
-FORMAT = 1
+use_firmware()
+from core import config  # noqa: E402
+
+FORMAT = 2
 OPEN_LABEL, CLOSE_LABEL = 1, 0
-FLASHED = ("model.mpy",)
+ENTRY = {"m2cgen": "model.mpy", "compact": "forest.bin"}
+BACKENDS = tuple(ENTRY)
+DEFAULT_PROFILE = "esp32s3"
+# m2cgen's .mpy holds ~31 B of RAM per node (10x8 forest, 650 nodes: 20 KB); below 20 B/node
+# times the nodes already over budget it is not worth an mpy-cross run (minutes on big ones)
+M2CGEN_MIN_RAM_PER_NODE = 20
+SELF_TEST_ROWS = 3
 RESERVED = frozenset({
-    "format", "model_id", "classes", "open_index", "n_features", "n_estimators", "max_depth",
-    "n_nodes", "sklearn", "m2cgen", "mpy_cross", "created", "files",
+    "format", "model_id", "backend", "classes", "open_index", "n_features", "n_estimators",
+    "max_depth", "n_nodes", "sklearn", "m2cgen", "mpy_cross", "created", "files",
+    "training_data", "profile", "budget", "compact", "verified", "self_test",
 })
 
 __all__ = ["CodegenError", "Package", "export_forest", "check_forest"]
@@ -52,10 +73,25 @@ class Package:
     dir: Path
     manifest: dict[str, Any]
     paths: dict[str, Path] = field(default_factory=dict)
+    budgets: list[budget.Budget] = field(default_factory=list)  # every backend considered
+
+    @property
+    def backend(self) -> str:
+        return str(self.manifest["backend"])
+
+    @property
+    def entry(self) -> Path:
+        return self.paths[ENTRY[self.backend]]
 
     @property
     def mpy(self) -> Path:
+        if "model.mpy" not in self.paths:
+            raise CodegenError(f"package {self.dir} ships the {self.backend} backend, no .mpy")
         return self.paths["model.mpy"]
+
+    def flashed(self) -> list[str]:
+        """What goes to the device: the manifest and the files it lists."""
+        return ["manifest.json", *self.manifest["files"]]
 
 
 def _split_thresholds(model: RandomForestClassifier) -> np.ndarray:
@@ -119,8 +155,46 @@ def file_entry(path: Path) -> dict[str, Any]:
     return {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
 
 
+def data_hash(X: np.ndarray, y: np.ndarray) -> dict[str, Any]:
+    """sha256 of the training frames: X then y, as C-order little-endian int64."""
+    X, y = np.asarray(X), np.asarray(y)
+    if X.ndim != 2 or y.shape != (X.shape[0],):
+        raise CodegenError(f"train_data must be X (n, f) and y (n,), got {X.shape}, {y.shape}")
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(X, dtype="<i8").tobytes())
+    h.update(np.ascontiguousarray(y, dtype="<i8").tobytes())
+    return {"sha256": h.hexdigest(), "rows": int(X.shape[0]), "open_rows": int(np.sum(y == 1)),
+            "encoding": "X then y, C-order little-endian int64"}
+
+
+def device_spec(model: RandomForestClassifier, extra: dict[str, Any]) -> dict[str, Any]:
+    """Feature spec and control parameters, checked here so the device never sees a package
+    it must refuse for its form; L_O, L_C and the filter window default to the firmware's."""
+    spec = extra.get("features")
+    n = int(model.n_features_in_)
+    if not isinstance(spec, dict) or not {"emg_mode", "rate_hz", "channels"} <= set(spec):
+        raise CodegenError("extra_manifest['features'] must give emg_mode, rate_hz and channels "
+                           f"(the device refuses a package without them), got {spec!r}")
+    if spec["emg_mode"] not in (0x01, 0x03):
+        raise CodegenError(f"features.emg_mode must be 0x01 or 0x03, got {spec['emg_mode']!r}")
+    if list(spec["channels"]) != list(range(len(spec["channels"]))) or len(spec["channels"]) != n:
+        raise CodegenError(f"features.channels {spec['channels']!r} must be 0..{n - 1} in order, "
+                           f"one per model feature")
+    if spec["emg_mode"] == 0x03 and not isinstance(spec.get("envelope_window"), int):
+        raise CodegenError("features.envelope_window (raw samples per envelope) is required "
+                           "for EMG mode 0x03")
+    cfg = config.DEFAULTS
+    out = {k: extra.get(k, cfg[k]) for k in ("l_open", "l_close", "median_window_s")}
+    for k in ("l_open", "l_close"):
+        if not isinstance(out[k], int) or not 0 <= out[k] <= 1000:
+            raise CodegenError(f"{k} must be permille 0..1000, got {out[k]!r}")
+    if not isinstance(out["median_window_s"], (int, float)) or not out["median_window_s"] > 0:
+        raise CodegenError(f"median_window_s must be > 0, got {out['median_window_s']!r}")
+    return out
+
+
 def build_manifest(model: RandomForestClassifier, model_id: str, files: dict[str, Path],
-                   extra: dict[str, Any]) -> dict[str, Any]:
+                   extra: dict[str, Any], fields: dict[str, Any]) -> dict[str, Any]:
     clash = sorted(RESERVED & set(extra))
     if clash:
         raise CodegenError(f"extra_manifest may not set reserved keys {clash}")
@@ -128,6 +202,7 @@ def build_manifest(model: RandomForestClassifier, model_id: str, files: dict[str
     manifest: dict[str, Any] = {
         "format": FORMAT,
         "model_id": model_id,
+        "backend": fields["backend"],
         "classes": classes,
         "open_index": classes.index(OPEN_LABEL),
         **forest_stats(model),
@@ -135,9 +210,10 @@ def build_manifest(model: RandomForestClassifier, model_id: str, files: dict[str
         "m2cgen": m2cgen.__version__,
         "mpy_cross": mpy_cross_version(),
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
-        "files": {name: file_entry(p) for name, p in files.items()},
     }
     manifest.update(extra)
+    manifest.update({k: v for k, v in fields.items() if k != "backend"})
+    manifest["files"] = {name: file_entry(p) for name, p in files.items()}
     return manifest
 
 
@@ -149,19 +225,159 @@ def _write_json(path: Path, manifest: dict[str, Any]) -> None:
     path.write_text(text + "\n")
 
 
+def _int_rows(X: np.ndarray | None, n_features: int, what: str) -> np.ndarray | None:
+    if X is None:
+        return None
+    X = np.asarray(X)
+    if X.ndim != 2 or X.shape[1] != n_features or len(X) == 0:
+        raise CodegenError(f"{what} must be non-empty rows of {n_features} features, got "
+                           f"shape {X.shape}")
+    Xi = np.rint(X).astype(np.int64)
+    if not np.array_equal(Xi, X):
+        raise CodegenError(f"{what} must hold integer features, as the device computes them")
+    if np.abs(Xi).max() >= compact.fw.BIAS:
+        raise CodegenError(f"{what} has features beyond +-{compact.fw.BIAS}, outside what the "
+                           "device computes and what float32 holds exactly")
+    return Xi
+
+
+def _self_test_rows(model: RandomForestClassifier, X: np.ndarray | None) -> list[list[int]]:
+    """A few rows spanning the model's range, for the device's boot self-test."""
+    if X is None:
+        return []
+    p1 = model.predict_proba(X)[:, 1]
+    order = np.argsort(p1, kind="stable")
+    pick = sorted({int(order[0]), int(order[len(order) // 2]), int(order[-1])})
+    return [X[i].tolist() for i in pick[:SELF_TEST_ROWS]]
+
+
+def _try_m2cgen(model: RandomForestClassifier, paths: dict[str, Path], profile: str,
+                force: bool) -> budget.Budget:
+    n_nodes = forest_stats(model)["n_nodes"]
+    b = budget.new("m2cgen", profile)
+    floor = M2CGEN_MIN_RAM_PER_NODE * n_nodes
+    if not force and floor > b.ram_budget:
+        return budget.skipped("m2cgen", profile,
+                              f"not compiled: {n_nodes} nodes at >= {M2CGEN_MIN_RAM_PER_NODE} B "
+                              f"per node hold >= {floor} B of RAM, over the {b.ram_budget} B "
+                              "model budget")
+    compile_mpy(paths["model.py"], paths["model.mpy"])
+    return budget.measure("m2cgen", profile, m2cgen_loader(paths["model.mpy"]), ["model.mpy"],
+                          n_features=int(model.n_features_in_))
+
+
+def _try_compact(model: RandomForestClassifier, paths: dict[str, Path], profile: str,
+                 cf: compact.CompactForest) -> budget.Budget:
+    paths["forest.bin"].write_bytes(compact.to_bytes(cf))
+    b = budget.measure("compact", profile, compact_loader(paths["forest.bin"]), ["forest.bin"],
+                       n_features=cf.n_features)
+    b.extra = {"array_bytes": cf.array_bytes()}
+    return b
+
+
+def verify_on_device(model: RandomForestClassifier, backend: str, path: Path, X: np.ndarray,
+                     cf: compact.CompactForest | None = None, heapsize: str = "2M"
+                     ) -> dict[str, Any]:
+    """The shipped backend run by MicroPython on every row of X, against scikit-learn:
+    decisions equal, probabilities within 1e-6 (compact: bit-equal to the host walk too).
+    Raises CodegenError on any difference; returns the figures for the manifest."""
+    loader = m2cgen_loader(path) if backend == "m2cgen" else compact_loader(path)
+    P = predict(loader, X, heapsize, timeout=300)
+    Q = model.predict_proba(X)
+    err = float(np.max(np.abs(P - Q)))
+    decided = model.classes_[np.argmax(P, axis=1)]
+    bad = np.flatnonzero(decided != model.predict(X))
+    out: dict[str, Any] = {"rows": int(len(X)), "interpreter": "micropython unix port",
+                           "max_abs_error": err, "decision_mismatches": int(bad.size)}
+    if cf is not None:
+        same = np.array_equal(P, compact.predict_proba(cf, X))
+        out["bit_equal_to_host"] = bool(same)
+        if not same:
+            raise CodegenError("the compact forest under MicroPython differs from its host walk")
+    if err > compact.TOLERANCE or bad.size:
+        raise CodegenError(f"{backend} under MicroPython differs from scikit-learn on "
+                           f"{len(X)} rows: max |dp| {err:.3g}, {bad.size} decisions differ "
+                           f"(first rows {bad[:5].tolist()})")
+    return out
+
+
 def export_forest(model: RandomForestClassifier, out_dir: Path, *, model_id: str,
-                  extra_manifest: dict[str, Any]) -> Package:
-    """Write model.py, model.mpy and manifest.json for `model` into `out_dir`."""
+                  extra_manifest: dict[str, Any], profile: str = DEFAULT_PROFILE,
+                  backend: str = "auto", train_data: tuple[np.ndarray, np.ndarray] | None = None,
+                  verify_X: np.ndarray | None = None) -> Package:
+    """Write the package for `model` and board `profile` into `out_dir`.
+
+    backend: "auto" (m2cgen if it fits, else compact), "m2cgen" or "compact"; a backend
+    that does not fit the profile is refused (CodegenError naming the numbers).
+    train_data: (X, y) the model was fitted on: hashed into the manifest, and its rows join
+    the exactness check and the boot self-test. verify_X: more rows (e.g. the test frames)
+    to check the shipped backend on, under MicroPython.
+    """
     check_forest(model)
     if not model_id or not isinstance(model_id, str):
         raise CodegenError(f"model_id must be a non-empty string, got {model_id!r}")
+    if backend not in ("auto", *BACKENDS):
+        raise CodegenError(f"backend must be auto, m2cgen or compact, got {backend!r}")
+    extra = dict(extra_manifest)
+    control = device_spec(model, extra)
+    budget.profile(profile)
+    n = int(model.n_features_in_)
+    Xt = _int_rows(train_data[0], n, "train_data X") if train_data is not None else None
+    Xv = _int_rows(verify_X, n, "verify_X")
+    rows = [a for a in (Xt, Xv) if a is not None]
+    X_check = np.concatenate(rows) if rows else None
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"model.py": out / "model.py", "model.mpy": out / "model.mpy",
-             "manifest.json": out / "manifest.json"}
+             "forest.bin": out / "forest.bin", "manifest.json": out / "manifest.json"}
+    for name in ("model.mpy", "forest.bin", "manifest.json"):  # no stale backend files
+        paths[name].unlink(missing_ok=True)
     paths["model.py"].write_text(generate_source(model))
-    compile_mpy(paths["model.py"], paths["model.mpy"])
-    flashed = {name: paths[name] for name in FLASHED}
-    manifest = build_manifest(model, model_id, flashed, dict(extra_manifest))
+    cf = compact.from_sklearn(model)
+
+    tried: list[budget.Budget] = []
+    chosen = None
+    for name in (BACKENDS if backend == "auto" else (backend,)):
+        b = (_try_m2cgen(model, paths, profile, force=backend == "m2cgen") if name == "m2cgen"
+             else _try_compact(model, paths, profile, cf))
+        tried.append(b)
+        if b.fits:
+            chosen = b
+            break
+    if chosen is None:
+        raise budget.refuse(tried)
+    shipped = ENTRY[chosen.backend]
+    for name in ENTRY.values():
+        if name != shipped:
+            paths[name].unlink(missing_ok=True)
+    paths = {k: v for k, v in paths.items() if k in ("model.py", "manifest.json", shipped)}
+
+    fields: dict[str, Any] = {"backend": chosen.backend, **control, "profile": profile,
+                              "budget": chosen.as_dict(),
+                              "training_data": data_hash(*train_data) if train_data else None}
+    if chosen.backend == "compact":
+        fields["compact"] = {"scale": compact.fw.SCALE, "n_nodes": cf.n_nodes,
+                             "encoding": f"core/forest.py v{compact.fw.VERSION}"}
+    if X_check is not None:
+        if chosen.backend == "compact":
+            host = compact.check_exact(model, cf, X_check)
+            if not host["ok"]:
+                raise CodegenError(f"the compact forest is not exact on the given frames: {host}")
+            fields["compact"]["check"] = {k: v for k, v in host.items() if k != "ok"}
+        fields["verified"] = verify_on_device(model, chosen.backend, paths[shipped], X_check,
+                                              cf if chosen.backend == "compact" else None)
+    test_rows = _self_test_rows(model, X_check)
+    if test_rows:
+        T = np.asarray(test_rows)
+        p1 = (compact.predict_proba(cf, T)[:, 1] if chosen.backend == "compact"
+              else model.predict_proba(T)[:, 1])
+        fields["self_test"] = {"rows": test_rows, "p1": [float(v) for v in p1]}
+    manifest = build_manifest(model, model_id, {shipped: paths[shipped]}, extra, fields)
     _write_json(paths["manifest.json"], manifest)
-    return Package(dir=out, manifest=manifest, paths=paths)
+    pkg = Package(dir=out, manifest=manifest, paths=paths, budgets=tried)
+    total = sum((out / f).stat().st_size for f in pkg.flashed())
+    if total > chosen.flash_budget:
+        raise CodegenError(f"the package needs {total} B of flash with its manifest, over the "
+                           f"{chosen.flash_budget} B budget of {profile}")
+    return pkg

@@ -1,4 +1,8 @@
-"""Run an exported model.mpy on the MicroPython unix port: RAM cost and predictions.
+"""Run a model on the MicroPython unix port: RAM cost and predictions.
+
+A `Loader` says how a script gets `score`: `m2cgen_loader` imports m2cgen's module (.mpy,
+or .py for the source baseline), `compact_loader` loads forest.bin with the firmware's
+own core.forest, compiled as for the image.
 
 Caveat: the unix port is a 64-bit build (8-byte pointers, 32-byte GC blocks, boxed floats),
 so its RAM figures are an upper bound for the 32-bit ESP32-S3 (4-byte pointers, 16-byte
@@ -7,6 +11,7 @@ blocks), not a replica of it. Flash cost is simply the .mpy's size.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -14,13 +19,17 @@ import shutil
 import subprocess
 import tempfile
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from codegen.errors import CodegenError
-from codegen.mpy import find_tool
+from codegen.mpy import compile_mpy, find_tool, mpy_cross_version
+
+FIRMWARE = Path(__file__).resolve().parent.parent / "firmware"
+CACHE = Path(tempfile.gettempdir()) / "orthosis-mpy-cache"
 
 RESULT_TAG = "@@RESULT "
 
@@ -32,27 +41,38 @@ RAM_SCRIPT = """\
 import gc, json, micropython, sys
 
 
+INFO = {}
+
+
+def load():
+LOAD
+
+
 def main(row):
     peak = getattr(micropython, "mem_peak", None)
     write = sys.stdout.write
     res = {"fits": False, "ram_bytes": None, "call_bytes": None, "peak": None,
-           "error": None, "score": None, "baseline_bytes": None, "heap_bytes": None}
+           "error": None, "score": None, "baseline_bytes": None, "heap_bytes": None,
+           "alloc_per_call": None}
     stage = "import"
     gc.collect()
     a = gc.mem_alloc()
     try:
-        import model
+        score = load()
         gc.collect()
         b = gc.mem_alloc()
         stage = "score"
-        p = model.score(row)
+        p = list(score(row))
         gc.collect()
         res["fits"] = True
         res["ram_bytes"] = b - a
         res["call_bytes"] = gc.mem_alloc() - a
         res["score"] = p
+        c = gc.mem_alloc()
+        score(row)
+        res["alloc_per_call"] = gc.mem_alloc() - c
     except MemoryError as e:
-        model = p = None
+        score = p = None
         gc.collect()
         write("@@OOM ")  # the heap may still be too full to build a message
         write(stage)
@@ -61,6 +81,7 @@ def main(row):
     res["peak"] = peak() if peak else None
     res["baseline_bytes"] = a
     res["heap_bytes"] = gc.mem_alloc() + gc.mem_free()
+    res.update(INFO)
     print("@@RESULT " + json.dumps(res))
 
 
@@ -71,8 +92,14 @@ main(ROW)
 # doubles as little-endian IEEE hex (exact, whatever the build's float formatting does).
 PREDICT_SCRIPT = """\
 import sys, struct, binascii
-import model
-score = model.score
+INFO = {}
+
+
+def load():
+LOAD
+
+
+score = load()
 write = sys.stdout.write
 pack = struct.pack
 hexlify = binascii.hexlify
@@ -87,14 +114,96 @@ write("@@RESULT %d\\n" % n)
 """
 
 
-def _run_mp(script: str, mpy_path: Path, heapsize: str, files: dict[str, str] | None = None,
+@dataclass(frozen=True)
+class Loader:
+    """How a MicroPython script gets `score`: files copied into its folder (relative path ->
+    source) and the body of its `load()` (statements indented 4 spaces, returning score;
+    they may record facts in the dict INFO, reported with the RAM figures)."""
+
+    files: dict[str, Path]
+    body: str
+    name: str = "model"
+
+    def flash_bytes(self, names: Sequence[str] | None = None) -> int:
+        return sum(Path(p).stat().st_size for n, p in self.files.items()
+                   if names is None or n in names)
+
+
+def m2cgen_loader(path: Path) -> Loader:
+    """m2cgen's module as `model`: a .mpy (what the device imports) or the .py source."""
+    path = Path(path)
+    return Loader({"model" + path.suffix: path}, "    import model\n    return model.score",
+                  str(path))
+
+
+def compact_loader(forest_bin: Path, fast: bool = True, march: str | None = None) -> Loader:
+    """forest.bin through the firmware's own core.forest, compiled as for the image (the viper
+    walk for `march`, default this unix port's architecture)."""
+    files: dict[str, Path] = {"forest.bin": Path(forest_bin)}
+    files.update(firmware_modules(("core/__init__.py", "core/forest.py", "core/forest_viper.py"),
+                                  march))
+    body = ("    from core import forest\n"
+            f"    f = forest.load('forest.bin', {bool(fast)})\n"
+            "    INFO['fast'] = f.fast\n"
+            "    return f.score")
+    return Loader(files, body, str(forest_bin))
+
+
+def unix_march() -> str | None:
+    """mpy-cross -march matching the MicroPython unix port, from its sys.implementation._mpy."""
+    global _UNIX_MARCH
+    if _UNIX_MARCH is None:
+        res = subprocess.run([str(find_tool("micropython")), "-c",
+                              "import sys; print(sys.implementation._mpy)"],
+                             capture_output=True, text=True, check=False)
+        try:
+            arch = int(res.stdout.strip()) >> 10
+        except ValueError:
+            arch = 0
+        _UNIX_MARCH = MARCH_BY_CODE.get(arch, "")
+    return _UNIX_MARCH or None
+
+
+# MP_NATIVE_ARCH_* codes (py/persistentcode.h) -> mpy-cross -march names
+MARCH_BY_CODE = {1: "x86", 2: "x64", 3: "armv6", 4: "armv6m", 5: "armv7m", 6: "armv7em",
+                 7: "armv7emsp", 8: "armv7emdp", 9: "xtensa", 10: "xtensawin", 11: "rv32imc",
+                 12: "rv64imc"}
+_UNIX_MARCH: str | None = None
+
+
+def firmware_modules(names: Sequence[str], march: str | None = None) -> dict[str, Path]:
+    """firmware/<name> compiled to .mpy (native modules for `march`, default the unix
+    port's), cached by content under the system temp dir. Returns {relative .mpy: path}."""
+    march = march or unix_march()
+    out: dict[str, Path] = {}
+    for name in names:
+        src = FIRMWARE / name
+        text = src.read_bytes()
+        native = b"@micropython.viper" in text or b"@micropython.native" in text
+        if native and march is None:
+            continue  # no native emitter for this interpreter: core.forest falls back
+        salt = f"{mpy_cross_version()} {march if native else ''}".encode()
+        key = hashlib.sha256(text + salt).hexdigest()
+        dst = CACHE / key[:16] / (Path(name).stem + ".mpy")
+        if not dst.is_file():  # compiled beside, then renamed: concurrent runs never see half
+            tmp = dst.with_name(f".{dst.name}.{os.getpid()}")
+            compile_mpy(src, tmp, march=march if native else None)
+            os.replace(tmp, dst)
+        out[str(Path(name).with_suffix(".mpy"))] = dst
+    return out
+
+
+def _run_mp(script: str, loader: Loader, heapsize: str, files: dict[str, str] | None = None,
             timeout: float = 120) -> subprocess.CompletedProcess[str]:
-    mpy_path = Path(mpy_path)
-    if not mpy_path.is_file():
-        raise CodegenError(f"no such .mpy: {mpy_path}")
+    script = script.replace("LOAD", loader.body)
     with tempfile.TemporaryDirectory(prefix="mpmeasure-") as tmp:
         work = Path(tmp)
-        shutil.copyfile(mpy_path, work / "model.mpy")
+        for rel, src in loader.files.items():
+            src = Path(src)
+            if not src.is_file():
+                raise CodegenError(f"no such file: {src}")
+            (work / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src, work / rel)
         (work / "run.py").write_text(script)
         for name, text in (files or {}).items():
             (work / name).write_text(text)
@@ -104,24 +213,25 @@ def _run_mp(script: str, mpy_path: Path, heapsize: str, files: dict[str, str] | 
             return subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True,
                                   timeout=timeout, check=False)
         except subprocess.TimeoutExpired as e:
-            raise CodegenError(f"micropython timed out after {timeout}s on {mpy_path}") from e
+            raise CodegenError(f"micropython timed out after {timeout}s on {loader.name}") from e
 
 
 def _output(res: subprocess.CompletedProcess[str]) -> str:
     return (res.stdout[-2000:] + res.stderr[-2000:]).strip()
 
 
-def measure_model_ram(mpy_path: Path, heapsize: str = "192K", *,
-                      row: Sequence[int] | None = None, n_features: int = 8) -> dict[str, Any]:
-    """Import `mpy_path` as `model` under `micropython -X heapsize=...` and call score() once.
+def measure_ram(loader: Loader, heapsize: str = "192K", *, row: Sequence[int] | None = None,
+                n_features: int = 8, timeout: float = 120) -> dict[str, Any]:
+    """Load the model under `micropython -X heapsize=...` and call score() twice.
 
-    Returns {fits, ram_bytes (kept by the import), call_bytes (after one score() call),
-    peak (micropython.mem_peak(), whole run incl. interpreter start-up), baseline_bytes,
-    heap_bytes, mpy_bytes, heapsize, error, score}. A MemoryError, even one so early that the
+    Returns {fits, ram_bytes (kept by the load), call_bytes (after one score() call),
+    alloc_per_call (bytes one more score() call allocates), peak (micropython.mem_peak(),
+    whole run incl. interpreter start-up), baseline_bytes, heap_bytes, heapsize, error,
+    score, and what the loader put in INFO}. A MemoryError, even one so early that the
     script never reports, gives fits=False with the error text; any other failure raises.
     """
     values = [int(v) for v in (row if row is not None else [0] * n_features)]
-    res = _run_mp(RAM_SCRIPT.replace("ROW", repr(values)), mpy_path, heapsize)
+    res = _run_mp(RAM_SCRIPT.replace("ROW", repr(values)), loader, heapsize, timeout=timeout)
     tagged = [ln for ln in res.stdout.splitlines() if ln.startswith(RESULT_TAG)]
     if tagged:
         out: dict[str, Any] = json.loads(tagged[-1][len(RESULT_TAG):])
@@ -131,9 +241,17 @@ def measure_model_ram(mpy_path: Path, heapsize: str = "192K", *,
         out = {"fits": False, "ram_bytes": None, "call_bytes": None, "peak": None,
                "error": f"MemoryError{where} (heap too full to report): {_output(res)}"}
     else:
-        raise CodegenError(f"micropython failed on {mpy_path} (exit {res.returncode}):\n"
+        raise CodegenError(f"micropython failed on {loader.name} (exit {res.returncode}):\n"
                            f"{_output(res)}")
-    out.update(heapsize=heapsize, mpy_bytes=Path(mpy_path).stat().st_size)
+    out["heapsize"] = heapsize
+    return out
+
+
+def measure_model_ram(mpy_path: Path, heapsize: str = "192K", *,
+                      row: Sequence[int] | None = None, n_features: int = 8) -> dict[str, Any]:
+    """measure_ram of an m2cgen .mpy imported as `model`; adds mpy_bytes."""
+    out = measure_ram(m2cgen_loader(mpy_path), heapsize, row=row, n_features=n_features)
+    out["mpy_bytes"] = Path(mpy_path).stat().st_size
     return out
 
 
@@ -147,15 +265,21 @@ def _rows_text(X: np.ndarray) -> str:
     return "\n".join(",".join(map(str, r)) for r in Xi.tolist()) + "\n"
 
 
-def mp_predict(mpy_path: Path, X: np.ndarray, heapsize: str = "192K",
-               timeout: float = 120) -> np.ndarray:
-    """model.score() of every row of X, computed by MicroPython: (n_rows, n_classes) float64."""
+def predict(loader: Loader, X: np.ndarray, heapsize: str = "192K",
+            timeout: float = 120) -> np.ndarray:
+    """score() of every row of X, computed by MicroPython: (n_rows, n_classes) float64."""
     text = _rows_text(X)
-    res = _run_mp(PREDICT_SCRIPT, mpy_path, heapsize, {"X.txt": text}, timeout)
+    res = _run_mp(PREDICT_SCRIPT, loader, heapsize, {"X.txt": text}, timeout)
     lines = res.stdout.splitlines()
     n = len(np.asarray(X))
     if res.returncode != 0 or not lines or lines[-1] != f"{RESULT_TAG}{n}":
-        raise CodegenError(f"micropython prediction failed on {mpy_path} "
+        raise CodegenError(f"micropython prediction failed on {loader.name} "
                            f"(exit {res.returncode}):\n{_output(res)}")
     raw = bytes.fromhex("".join(lines[:-1]))
     return np.frombuffer(raw, dtype="<f8").reshape(n, -1).copy()
+
+
+def mp_predict(mpy_path: Path, X: np.ndarray, heapsize: str = "192K",
+               timeout: float = 120) -> np.ndarray:
+    """model.score() of every row of X for an m2cgen .mpy, computed by MicroPython."""
+    return predict(m2cgen_loader(mpy_path), X, heapsize, timeout)

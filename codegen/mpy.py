@@ -17,6 +17,7 @@ and 100 trees take about 0.6 s, 7 s, 35 s and 113 s.
 
 from __future__ import annotations
 
+import functools
 import shutil
 import subprocess
 import sys
@@ -41,6 +42,7 @@ def find_tool(name: str) -> Path:
     return Path(found)
 
 
+@functools.cache
 def mpy_cross_version() -> str:
     """E.g. 'MicroPython v1.29.0 on 2026-08-29; mpy-cross emitting mpy v6.3'."""
     res = subprocess.run([str(find_tool("mpy-cross")), "--version"], capture_output=True,

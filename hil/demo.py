@@ -37,6 +37,7 @@ use_firmware()
 from core import config, features, intent  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "myo-readings"
+BOOT_TO_STREAM_S = 1.0  # boot, scan, connect, configure the armband: ~0.4 s, with margin
 
 
 @dataclass
@@ -105,7 +106,7 @@ def run(session: str, profile: str, build: Path, trees: int, depth: int, seed: i
     replay = Replay(split.test.emg, split.test.rate_hz, split.test.emg_mode)
     rig = Rig(flash, Plant(plant_params, seed=seed), replay, profile=profile)
     rig.effort = _effort_from(split.test, replay)
-    res = rig.run(rig.myo_connect_s + split.test.duration_s + 0.5)
+    res = rig.run(BOOT_TO_STREAM_S + split.test.duration_s + 0.5)
     return report(res, split, replay, model, pkg.manifest, window)
 
 

@@ -26,16 +26,20 @@ from pathlib import Path
 import numpy as np
 
 from hil.emg_source import Replay
+from hil.myo import EmulatedMyo
 from hil.plant import Plant
+from hil.serial_port import SerialPort
 from host.firmware import use_firmware
 
 use_firmware()
-from core import telemetry  # noqa: E402
+from core import frames, link, telemetry  # noqa: E402
 
 MICROPYTHON = Path(sys.executable).parent / "micropython"
-SYNC = struct.Struct("<BQhBBH")
+SYNC = struct.Struct("<BQhBH")
 REPLY = struct.Struct("<BQiBBiH")
-NOTIF = struct.Struct("<QBB")
+EVENT = struct.Struct("<QBH")
+REQ = struct.Struct("<BH")
+U16 = struct.Struct("<H")
 MASK = 0x3FFFFFFF
 HEAPS = {"esp32s3": "192K", "esp32": "96K"}
 
@@ -56,6 +60,7 @@ class RunResult:
     heap_peak: int | None = None
     heap_hw: int | None = None  # allocated incl. garbage just before a collection
     syncs: int = 0
+    messages: list[tuple[float, int, bytes]] = field(default_factory=list)
 
     @property
     def speed(self) -> float:
@@ -66,7 +71,7 @@ class RunResult:
 
 
 TEL_FIELDS = ["t_us", "frame", "p_open", "p_open2", "command", "mode", "faults", "x", "force",
-              "duty"]
+              "duty", "rejects", "corrupt"]
 TRACE_FIELDS = ["t_us", "x_mm", "hand_mm", "tension_n", "duty", "led"]
 
 
@@ -80,14 +85,16 @@ class Rig:
     stall_timeout_s: float = 20.0
     events: list[tuple[int, Callable[[Rig], None]]] = field(default_factory=list)
     effort: Callable[[int], tuple[float, float]] | None = None
-    myo_connect_s: float = 0.3  # armband link up this long after the firmware asks
-    myo_online: bool = True
-    injected: list[tuple[int, int, bytes]] = field(default_factory=list)
+    myo: EmulatedMyo | None = None
+    serial: SerialPort | None = None
+    device_id: str = "e0e0e0e0e0e00001"
+    max_speed: float | None = None  # cap on virtual / wall time, for interactive hosts
 
-    def inject(self, t_s: float, char: int, payload: bytes) -> None:
-        """An extra notification from the armband at t_s (corrupt ones, for tests)."""
-        self.injected.append((round(t_s * 1e6), char, payload))
-        self.injected.sort(key=lambda n: n[0])
+    def __post_init__(self) -> None:
+        if self.myo is None:
+            self.myo = EmulatedMyo(self.replay)
+        if self.serial is None:
+            self.serial = SerialPort(pty=False)
 
     def at(self, t_s: float, fn: Callable[[Rig], None]) -> None:
         """Run fn(rig) when the virtual clock reaches t_s."""
@@ -99,7 +106,7 @@ class Rig:
         fw_rx, rig_tx = os.pipe()  # rig -> firmware replies
         rig_rx, fw_tx = os.pipe()  # firmware -> rig syncs
         env = dict(os.environ, ORTHO_EMU_RX=str(fw_rx), ORTHO_EMU_TX=str(fw_tx),
-                   ORTHO_PROFILE=self.profile)
+                   ORTHO_PROFILE=self.profile, ORTHO_DEVICE_ID=self.device_id)
         env.pop("MICROPYPATH", None)
         proc = subprocess.Popen(
             [str(MICROPYTHON), "-X", f"heapsize={heap}", "main.py"],
@@ -113,24 +120,31 @@ class Rig:
         reader.start()
         end_us = round(duration_s * 1e6)
         wall0 = time.perf_counter()
-        tel: list[tuple] = []
         trace: list[tuple] = []
         conversions: list[tuple] = []
+        tap = Tap()
         syncs = 0
-        stream_start: int | None = None
+        myo = self.myo
+        assert myo is not None and self.serial is not None
+
+        def read(n: int) -> bytes:
+            return _read(rig_rx, n, self.stall_timeout_s, proc, console)
+
         try:
             while True:
-                head = _read(rig_rx, SYNC.size, self.stall_timeout_s, proc, console)
-                if head is None:
-                    break
-                tag, t_wake, duty, led, myo_mode, n_tel = SYNC.unpack(head)
+                head = read(SYNC.size)
+                tag, t_wake, duty, led, n_req = SYNC.unpack(head)
                 if tag != 0x53:
                     raise RigError(f"firmware link out of step (tag {tag:#x})")
                 now = self.plant.t_us
-                for _ in range(n_tel):
-                    n = _read(rig_rx, 1, self.stall_timeout_s, proc, console)[0]
-                    rec = telemetry.unpack(_read(rig_rx, n, self.stall_timeout_s, proc, console))
-                    tel.append((now - ((now - rec[0]) & MASK),) + rec[1:])
+                for _ in range(n_req):
+                    op, n = REQ.unpack(read(REQ.size))
+                    myo.request(now, op, read(n) if n else b"")
+                (n_tx,) = U16.unpack(read(2))
+                tx = read(n_tx) if n_tx else b""
+                if tx:
+                    tap.feed(tx, now)
+                    self.serial.device_wrote(tx)
                 syncs += 1
                 if now >= end_us:
                     break
@@ -139,28 +153,24 @@ class Rig:
                 self._advance(t_wake)
                 trace.append((t_wake, self.plant.x_mm, self.plant.hand_mm,
                               self.plant.tension_n, duty, led))
-                notifs: list[tuple[int, int, bytes]] = []
-                if myo_mode and self.replay is not None:
-                    if stream_start is None:
-                        stream_start = t_wake + round(self.myo_connect_s * 1e6)
-                        self.replay.start(stream_start, myo_mode)
-                    notifs = self.replay.due(t_wake)
-                    if not self.myo_online:
-                        notifs = []
-                if myo_mode:
-                    while self.injected and self.injected[0][0] <= t_wake:
-                        notifs.append(self.injected.pop(0))
-                    notifs.sort(key=lambda n: n[0])
+                events = myo.events_until(t_wake)
                 conv = self.plant.poll_conversion()
                 if conv is not None:
                     conversions.append((self._last_conversion_us(), t_wake, conv))
                 flags = (1 if conv is not None else 0) | (2 if self.plant.loadcell_silent else 0)
                 out = [REPLY.pack(0x52, t_wake, self.plant.encoder_counts(),
-                                  1 if self.plant.button else 0, flags, conv or 0, len(notifs))]
-                for t_n, char, payload in notifs:
-                    out.append(NOTIF.pack(t_n, char, len(payload)))
+                                  1 if self.plant.button else 0, flags, conv or 0, len(events))]
+                for t_e, code, payload in events:
+                    out.append(EVENT.pack(t_e, code, len(payload)))
                     out.append(payload)
+                rx = self.serial.host_wrote(512)
+                out.append(U16.pack(len(rx)))
+                out.append(rx)
                 os.write(rig_tx, b"".join(out))
+                if self.max_speed:
+                    ahead = t_wake / 1e6 / self.max_speed - (time.perf_counter() - wall0)
+                    if ahead > 0:
+                        time.sleep(ahead)
         finally:
             os.close(rig_tx)
             try:
@@ -170,13 +180,15 @@ class Rig:
                 proc.wait()
             reader.join(timeout=5)
             os.close(rig_rx)
+            self.serial.close()
         wall = time.perf_counter() - wall0
         result = RunResult(
             console=console,
-            telemetry=_structured(tel, TEL_FIELDS),
+            telemetry=_structured(tap.telemetry, TEL_FIELDS),
             trace=_structured(trace, TRACE_FIELDS),
             conversions=_structured(conversions, ["t_us", "delivered_us", "counts"]),
             sim_s=self.plant.t_us / 1e6, wall_s=wall, returncode=proc.returncode, syncs=syncs,
+            messages=tap.messages,
         )
         stop = result.lines(" STOP ")
         if stop:
@@ -200,6 +212,30 @@ class Rig:
         if self.effort is not None:
             self.plant.set_effort(*self.effort(self.plant.t_us))
         self.plant.advance(max(t, self.plant.t_us))
+
+
+class Tap:
+    """A probe on the device's serial TX line: decodes the host-link frames it carries
+    (with the firmware's own framing code) so the rig can score what the device said."""
+
+    def __init__(self) -> None:
+        self.decoder = frames.Decoder()
+        self.telemetry: list[tuple] = []
+        self.messages: list[tuple[float, int, bytes]] = []
+
+    def feed(self, data: bytes, now: int) -> None:
+        d = self.decoder
+        for b in data:
+            n = d.feed(b)
+            if n < 2:
+                continue
+            typ = d.body[1]
+            payload = bytes(d.body[2:n])
+            if typ == link.TELEMETRY:
+                rec = telemetry.unpack(payload)
+                self.telemetry.append((now - ((now - rec[0]) & MASK),) + rec[1:])
+            else:
+                self.messages.append((now, typ, payload))
 
 
 def _structured(rows: list[tuple], names: list[str]) -> np.ndarray:

@@ -9,6 +9,7 @@ flash is a folder; the same tree goes to a real board with mpremote (codegen iss
 from __future__ import annotations
 
 import json
+import platform
 import shutil
 from pathlib import Path
 
@@ -16,12 +17,25 @@ from codegen.mpy import compile_mpy
 
 FIRMWARE = Path(__file__).resolve().parent.parent / "firmware"
 BOARDS = ("esp32s3", "emu")
+EMU_BLUETOOTH = Path(__file__).resolve().parent.parent / "hil" / "mp" / "bluetooth.py"
+
+
+def native_arch(board: str) -> str:
+    """mpy-cross -march for a board: the ESP32-S3's Xtensa, or this host's CPU for the
+    emulator (the unix port runs natively)."""
+    if board == "esp32s3":
+        return "xtensawin"
+    machine = platform.machine()
+    return {"x86_64": "x64", "AMD64": "x64", "aarch64": "aarch64", "i686": "x86"}.get(
+        machine, "x64")
 
 
 def build_image(board: str, out: Path, march: str | None = None) -> Path:
     """Compile firmware/ for `board` into `out` (emptied first). Returns `out`."""
     if board not in BOARDS:
         raise ValueError(f"unknown board {board!r}; choose one of {', '.join(BOARDS)}")
+    if march is None:  # native/viper code must target the CPU that will run it
+        march = native_arch(board)
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
@@ -29,6 +43,8 @@ def build_image(board: str, out: Path, march: str | None = None) -> Path:
         for src in sorted((FIRMWARE / pkg).glob("*.py")):
             compile_mpy(src, out / pkg / (src.stem + ".mpy"), march=march)
     compile_mpy(FIRMWARE / "boards" / f"{board}.py", out / "board.mpy", march=march)
+    if board == "emu":  # the unix port has no radio: the emulator's bluetooth module
+        compile_mpy(EMU_BLUETOOTH, out / "bluetooth.mpy", march=march)
     shutil.copy2(FIRMWARE / "main.py", out / "main.py")
     return out
 

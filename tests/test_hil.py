@@ -195,7 +195,7 @@ def emg_rig(make_flash, split):
 
 def test_replayed_stream_opens_and_closes_the_hand(emg_rig, split):
     rig = emg_rig()
-    res = rig.run(rig.myo_connect_s + 30.0)
+    res = rig.run(demo.BOOT_TO_STREAM_S + 30.0)
     tel = res.telemetry
     cmd = tel["command"].astype(int)
     gt = demo.ground_truth(split.test, rig.replay.t0_us, tel["t_us"])
@@ -213,49 +213,73 @@ def test_replayed_stream_opens_and_closes_the_hand(emg_rig, split):
     assert res.returncode == 0
 
 
-def test_emg_timeout_releases_and_waits_for_settle_and_close(emg_rig, split):
+def _silence(r: Rig) -> None:
+    r.myo.drop_p = 1.0  # link up, notifications lost
+    r.last_before_silence = r.myo.last_sent_us
+
+
+def _unsilence(r: Rig) -> None:
+    r.myo.drop_p = 0.0
+
+
+MYO_FAULTS = {
+    # kind: (inject, restore, fault observable at the cut itself?)
+    "silent": (_silence, _unsilence, False),
+    "disconnect": (lambda r: r.myo.disconnect(r.plant.t_us), lambda r: None, True),
+    "sleep": (lambda r: r.myo.sleep(r.plant.t_us), lambda r: r.myo.wake(r.plant.t_us), True),
+    "new-firmware": (lambda r: r.myo.sleep(r.plant.t_us),
+                     lambda r: r.myo.wake(r.plant.t_us, firmware=(1, 7, 0, 2)), True),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(MYO_FAULTS))
+def test_myo_fault_releases_then_waits_for_settle_and_close(emg_rig, split, kind):
+    """Link loss or silent EMG while the hand is held open: the tendon releases within
+    one control period of the fault being observable (a disconnect at once, silence after
+    emg_timeout_ms) and always within 100 ms of the fault; EMG control resumes only after
+    frames flowed for the settling time and the user's intent was CLOSE."""
+    inject, restore, immediate = MYO_FAULTS[kind]
     rig = emg_rig()
     rec = split.test
-    # pick the middle of the second open segment of the stream
     opens = np.flatnonzero(np.diff((rec.intent == 1).astype(int)) == 1)
-    t_cut = rig.myo_connect_s + (opens[1] + 1) / rec.rate_hz + 3.0
-    rig.at(t_cut, lambda r: setattr(r, "myo_online", False))
-    rig.at(t_cut + 1.0, lambda r: setattr(r, "myo_online", True))
+    t_cut = demo.BOOT_TO_STREAM_S + (opens[1] + 1) / rec.rate_hz + 3.0  # mid-open
+    rig.at(t_cut, inject)
+    rig.at(t_cut + 1.0, restore)
     res = rig.run(t_cut + 8.0)
     cut_us = t_cut * 1e6
     tel_t = res.telemetry["t_us"]
-    last_frame = tel_t[tel_t < cut_us].max()
-    notif_before = last_frame  # frames end with the last notification that arrived
-    observable = notif_before + 100_000  # emg_timeout_ms
+    # silence is observable emg_timeout_ms after the last notification that got through
+    observable = cut_us if immediate else rig.last_before_silence + 100_000
     t, duty = decided(res)
     x_cut = np.interp(cut_us, res.trace["t_us"], res.trace["x_mm"])
-    assert x_cut > 0.5 * STROKE and duty[t < cut_us][-1] >= 0  # open when the link dies
+    assert x_cut > 0.5 * STROKE and duty[t < cut_us][-1] >= 0  # open when the fault hits
     extend = t[(t >= observable) & (duty < 0)][0]
     assert extend - observable <= PERIOD_US
+    assert extend - cut_us <= 100_000
     fault = log_times(res, "FAULT", "EMG_TIMEOUT")
+    assert any(0 <= f - observable <= PERIOD_US for f in fault), (fault, observable)
     clear = [c for c in log_times(res, "CLEAR", "EMG_TIMEOUT") if c > cut_us]
-    assert any(abs(f - observable) <= 2 * PERIOD_US for f in fault)
-    assert clear and clear[0] >= (t_cut + 1.0) * 1e6 + 500_000 - 20_000  # settle time
+    resumed = tel_t[tel_t > observable + PERIOD_US].min()  # frames flow again
+    assert clear and clear[0] - resumed >= 500_000 - 20_000  # emg_settle_ms
     armed = [a for a in log_times(res, "ARMED", "resuming") if a > clear[0]]
     assert armed, "EMG control resumed"
-    # it resumed on a CLOSE command, never straight into an open
     tel = res.telemetry
     k = np.searchsorted(tel["t_us"], armed[0])
-    assert tel["command"][max(k - 1, 0)] == 0
+    assert tel["command"][max(k - 1, 0)] == 0  # resumed on CLOSE, never straight into open
+    if kind == "new-firmware":
+        assert any("firmware 1.7.0" in ln for ln in res.console)
 
 
-def test_corrupt_payloads_are_dropped_counted_and_never_move(emg_rig, make_flash, split):
-    rec = split.test
-    rig = Rig(make_flash("emg"), Plant(PlantParams(), seed=5), None)
-    for k in range(300):  # only garbage arrives: truncated, oversize, empty
-        rig.inject(0.5 + k * 0.01, k % 4, bytes([7] * (0, 5, 15, 17, 20)[k % 5]))
+def test_corrupt_payloads_are_dropped_counted_and_never_move(emg_rig):
+    rig = emg_rig()
+    rig.myo.corrupt_p = 1.0  # every notification truncated or oversized
     res = rig.run(4.0)
     assert res.returncode == 0
+    assert rig.myo.corrupted > 100
     assert [ln for ln in res.console if ln.split()[2:3] == ["BAD_PAYLOAD"]]
     assert res.trace["duty"].max() <= 0
     assert res.trace["x_mm"].max() < 0.1
     assert len(res.telemetry) == 0  # no frame was made from garbage
-    del rec
 
 
 def test_missing_model_means_button_only_and_no_motion(make_flash, split):
@@ -301,7 +325,7 @@ def test_corrupt_model_refused(make_flash, package, tmp_path, damage, split):
 @pytest.mark.parametrize("profile", ["esp32s3"])
 def test_heap_peak_reported_within_budget(emg_rig, profile):
     rig = emg_rig()
-    res = rig.run(rig.myo_connect_s + 20.0)
+    res = rig.run(demo.BOOT_TO_STREAM_S + 20.0)
     budget = profiles.PROFILES[profile]["heap"]
     assert res.heap_peak is not None and res.heap_peak > 0
     assert res.heap_peak <= budget

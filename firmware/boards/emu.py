@@ -1,6 +1,7 @@
 """Emulated board: the firmware's side of the lockstep link to hil/ (see
 docs/board-interface.md). The emulator owns time; this board only moves forward in
-sleep_until, by sending one sync and blocking for one reply.
+sleep_until, by sending one sync and blocking for one reply. The radio (emulated
+`bluetooth` module) and the USB serial port travel over the same link.
 """
 import os
 import struct
@@ -15,8 +16,10 @@ _MASK = const(0x3FFFFFFF)
 _HALF = const(0x20000000)
 _REPLY_HEAD = "<BQiBBiH"
 _REPLY_HEAD_LEN = const(21)
-_TEL_MAX = const(8192)
-_TEL_START = const(15)  # sync header (13 bytes) + u16 record count
+_SYNC_HEAD = const(14)  # u8 tag, u64 t_wake, i16 duty, u8 led, u16 n_req
+_REQ_MAX = const(2048)
+_TX_MAX = const(8192)
+_RX_MAX = const(1024)
 
 
 class _Dout:
@@ -65,18 +68,23 @@ class Board:
             raise SystemExit("emulated board needs ORTHO_EMU_RX/TX (run it from hil/)")
         self._rx = open("/dev/fd/" + rx, "rb")
         self._tx = open("/dev/fd/" + tx, "wb")
+        self.DEVICE_ID = bytes.fromhex(os.getenv("ORTHO_DEVICE_ID") or "e0e0e0e0e0e00001")
         self._t = 0
         self._duty = 0
         self._led = 0
-        self._myo_mode = 0
-        self._handler = None
         self._enc = 0
         self._button = 0
         self._head = bytearray(_REPLY_HEAD_LEN)
-        self._body = bytearray(4096)
-        self._tel = bytearray(_TEL_MAX)
-        self._tel_len = _TEL_START
-        self._tel_n = 0
+        self._body = bytearray(512)
+        self._req = bytearray(_SYNC_HEAD + _REQ_MAX)
+        self._req_len = _SYNC_HEAD
+        self._req_n = 0
+        self._out = bytearray(2 + _TX_MAX)
+        self._out_len = 2
+        self._in = bytearray(_RX_MAX)
+        self._in_len = 0
+        self._in_pos = 0
+        self.tx_dropped = 0
         self._dout = _Dout()
         self.loadcell = HX711(self._dout, _Sck(self._dout))
 
@@ -103,18 +111,40 @@ class Board:
     def led(self, state):
         self._led = state
 
-    def myo_start(self, mode, handler):
-        self._myo_mode = mode
-        self._handler = handler
+    def ble(self):
+        import bluetooth  # the emulated module installed beside this board
 
-    def telemetry(self, rec):
-        n = len(rec)
-        if self._tel_len + 1 + n > _TEL_MAX:
-            return  # link saturated: drop, as a real radio would
-        self._tel[self._tel_len] = n
-        self._tel[self._tel_len + 1:self._tel_len + 1 + n] = rec
-        self._tel_len += 1 + n
-        self._tel_n += 1
+        bluetooth._attach(self)
+        return bluetooth, bluetooth.BLE()
+
+    def radio(self, op, payload):
+        """Called by the emulated bluetooth module: queue one request for the next sync."""
+        n = len(payload)
+        if self._req_len + 3 + n > len(self._req):
+            raise OSError(12)  # ENOMEM: the controller's command queue is full
+        struct.pack_into("<BH", self._req, self._req_len, op, n)
+        self._req[self._req_len + 3:self._req_len + 3 + n] = payload
+        self._req_len += 3 + n
+        self._req_n += 1
+
+    def serial_write(self, data):
+        n = len(data)
+        if self._out_len + n > len(self._out):
+            self.tx_dropped += n  # host not reading: drop, as a full USB FIFO would
+            return 0
+        self._out[self._out_len:self._out_len + n] = data
+        self._out_len += n
+        return n
+
+    def serial_read(self, buf):
+        n = self._in_len - self._in_pos
+        if n <= 0:
+            return 0
+        if n > len(buf):
+            n = len(buf)
+        buf[:n] = memoryview(self._in)[self._in_pos:self._in_pos + n]
+        self._in_pos += n
+        return n
 
     def console(self, line):
         print(line)
@@ -122,14 +152,16 @@ class Board:
     # link ----------------------------------------------------------------------------
 
     def _sync(self, t_wake):
-        # one write per sync: header and queued telemetry share the preallocated buffer
-        struct.pack_into("<BQhBBH", self._tel, 0, _SYNC, t_wake, self._duty, self._led,
-                         self._myo_mode, self._tel_n)
-        self._tx.write(memoryview(self._tel)[:self._tel_len])  # FileIO: unbuffered
-        self._tel_len = _TEL_START
-        self._tel_n = 0
+        struct.pack_into("<BQhBH", self._req, 0, _SYNC, t_wake, self._duty, self._led,
+                         self._req_n)
+        self._tx.write(memoryview(self._req)[:self._req_len])  # FileIO: unbuffered
+        struct.pack_into("<H", self._out, 0, self._out_len - 2)
+        self._tx.write(memoryview(self._out)[:self._out_len])
+        self._req_len = _SYNC_HEAD
+        self._req_n = 0
+        self._out_len = 2
         self._read_into(self._head, _REPLY_HEAD_LEN)
-        tag, t_now, enc, button, hx_flags, hx_value, n_notif = struct.unpack(
+        tag, t_now, enc, button, hx_flags, hx_value, n_events = struct.unpack(
             _REPLY_HEAD, self._head)
         if tag != _REPLY:
             raise SystemExit("emulator link out of step")
@@ -140,13 +172,27 @@ class Board:
             self._dout.word = hx_value & 0xFFFFFF
             self._dout.bit = 0
         body = self._body
-        for _ in range(n_notif):
-            self._read_into(body, 10)
-            t_arr, char, n = struct.unpack_from("<QBB", body)
-            self._read_into(body, n)
-            self._t = t_arr  # the IRQ fires at the notification's own time
-            if self._handler is not None:
-                self._handler(char, memoryview(body)[:n])
+        if n_events:
+            import bluetooth
+
+            for _ in range(n_events):
+                self._read_into(body, 11)
+                t_ev, event, n = struct.unpack_from("<QBH", body)
+                self._read_into(body, n)
+                self._t = t_ev  # the IRQ fires at the event's own time
+                bluetooth._dispatch(event, body, n)
+        self._read_into(body, 2)
+        n_rx = struct.unpack_from("<H", body)[0]
+        if self._in_pos >= self._in_len:
+            self._in_pos = self._in_len = 0
+        room = len(self._in) - self._in_len
+        take = n_rx if n_rx <= room else room
+        self._read_into(memoryview(self._in)[self._in_len:], take)
+        self._in_len += take
+        while n_rx > take:  # more than the UART buffer holds: the rest is lost
+            k = n_rx - take if n_rx - take < len(body) else len(body)
+            self._read_into(body, k)
+            take += k
         self._t = t_now
 
     def _read_into(self, buf, n):

@@ -14,7 +14,7 @@ from array import array
 
 from micropython import const
 
-from core import config, faults, intent, modelpkg, myo, status, ticks
+from core import config, faults, intent, link, modelpkg, myo, service, status, ticks
 from core.features import RawEnvelope
 from core.log import EventLog
 from core.ringbuf import SLOT, PayloadRing
@@ -61,12 +61,19 @@ class App:
         self._last_frame = None
         self.intent = None
         self.model = None
+        self.manifest = None
         self.mode = MODES.get(cfg["mode"], MODE_BUTTON)
         self.armed = False
         self._load_model()
         if self.mode == MODE_EMG and self.intent is None:
             self.mode = MODE_BUTTON
         self.tel = Telemetry()
+        self.auth = link.Auth(board.ROOT, board.DEVICE_ID)
+        self.usb = link.Link("usb", board.serial_write, self.auth, self._on_message, True)
+        self.log.tap = self._log_to_host
+        self._rx = bytearray(64)
+        self.myo = None
+        self.myo_state = 0
         self.duty = 0
         self.override = False  # button held in EMG mode
         self.host_fraction = 0.0
@@ -88,7 +95,7 @@ class App:
 
     def _note(self, code, text):
         self.info |= code
-        self.log.event("W", faults.name(code), text)
+        self.log.event("W", faults.name(code), text, quiet=True)
 
     def _load_model(self):
         try:
@@ -101,6 +108,7 @@ class App:
             clf = intent.Classifier(score, manifest["open_index"])
             self.intent = intent.Intent(clf, window, l_open, l_close)
             self.model = manifest.get("model_id", "?")
+            self.manifest = manifest
             self.log.event("I", "MODEL", "loaded %s L_O=%d L_C=%d window=%d" % (
                 self.model, l_open, l_close, window))
         except Exception as e:  # ModelError, or a manifest with wrong types
@@ -117,12 +125,48 @@ class App:
         self.board.motor(0)
         self.board.led(status.BOOT)
         self.tendon.zero_here(self.board.encoder())
-        try:
-            self.board.myo_start(self.emg_mode, self._on_notify)
-        except Exception as e:
-            self.log.event("E", "MYO", "EMG link not started: %r" % (e,))
         self.log.event("I", "BOOT", "mode=%d emg_mode=%d stroke=%s" % (
             self.mode, self.emg_mode, self.cfg["stroke_mm"]))
+        if self.myo is not None:  # already attached (tests drive the EMG themselves)
+            return
+        try:
+            from drivers.myo_central import MyoCentral
+
+            bt, ble = self.board.ble()
+            addr = self.cfg["myo_address"]
+            self.myo = MyoCentral(bt, ble, self.emg_mode, self._on_notify, self.board.ticks_us,
+                                  ticks.diff, self._myo_log,
+                                  bytes.fromhex(addr) if addr else None)
+            self.myo.start()
+        except Exception as e:
+            self.myo = None
+            self.log.event("E", "MYO", "EMG link not started: %r" % (e,))
+
+    def _myo_log(self, code, text):
+        self.log.event("I", code, text)
+
+    def _log_to_host(self, line):
+        self.usb.send(link.LOG_LINE, line.encode())
+
+    def _on_message(self, ln, typ, body, start, end):
+        service.handle(self, ln, typ, body, start, end)
+
+    def set_mode(self, mode):
+        if mode != self.mode:
+            self.mode = mode
+            self.armed = False
+            self.override = False
+            self.host_fraction = 0.0
+            self.log.event("I", "MODE", "mode %d" % mode)
+            self.board.led(LED_FOR_MODE[mode])
+
+    def _poll_link(self):
+        rx = self._rx
+        while True:
+            n = self.board.serial_read(rx)
+            if n <= 0:
+                return
+            self.usb.feed(rx, n)
 
     # IRQ context: copy bytes, nothing else ------------------------------------------
 
@@ -174,8 +218,9 @@ class App:
         rec = self.tel.pack(
             t, self.frames, p, p2, cmd, self.mode, self.safety.active | self.info,
             self.tendon.x, self.safety.force, self.duty,
+            self.auth.rejected, self.usb.decoder.bad,
         )
-        self.board.telemetry(rec)
+        self.usb.send(link.TELEMETRY, rec)
 
     def _read_loadcell(self, now):
         cell = self.board.loadcell
@@ -226,6 +271,9 @@ class App:
         return it is not None and it.filter.full() and it.command == intent.CLOSE and not button
 
     def step(self, now):
+        self._poll_link()
+        if self.myo is not None:
+            self.myo_state = self.myo.poll(now)
         self._drain()
         self._read_loadcell(now)
         x = self.tendon.measure(self.board.encoder())
@@ -233,7 +281,10 @@ class App:
         self._x_prev = x
         button = self._read_button()
         target = self._target(button)
-        emg_age = None if self._last_frame is None else ticks.diff(now, self._last_frame)
+        streaming = self.myo is not None and self.myo.streaming()
+        emg_age = None
+        if streaming and self._last_frame is not None:  # link down: no EMG, whatever came last
+            emg_age = ticks.diff(now, self._last_frame)
         emg_needed = self.mode == MODE_EMG and not button
         active = self.safety.check(
             now, self.duty, speed, self.tendon.target - x, emg_age, emg_needed)

@@ -33,6 +33,7 @@ DEFAULTS = {
     "fault_clear_ms": 500,
     "release_ms": 2500,
     "log_max_bytes": 65536,
+    "myo_address": "",  # hex; empty: scan for the armband's control service
 }
 
 CONFIG_FILE = "config.json"
@@ -55,6 +56,19 @@ def load(root, overrides=None):
     except Exception as e:  # corrupt JSON: keep defaults, report
         error = "config.json unreadable: %s" % e
     return cfg, error
+
+
+def save(root, changes):
+    """Merge changes into config.json (written whole: a config is small)."""
+    path = _join(root, CONFIG_FILE)
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except (OSError, ValueError):
+        data = {}
+    data.update(changes)
+    with open(path, "w") as f:
+        json.dump(data, f)
 
 
 def _merge(cfg, data):

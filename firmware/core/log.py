@@ -1,8 +1,8 @@
 """Event log: one line per event to the console and appended to flash.
 
-Lines are `t_ms LEVEL CODE text`. Repeats of one code within `quiet_ms` are counted, not
-written, so a stream of corrupt packets cannot flood the flash; the count is reported
-with the next line of that code.
+Lines are `t_ms LEVEL CODE text`. Events that can come in floods (corrupt packets) are
+logged with quiet=True: their repeats within `quiet_ms` are counted, not written, and the
+count goes with the next line of that code. Faults and state changes are never held back.
 """
 from core.config import _join
 from core.ticks import diff
@@ -19,20 +19,27 @@ class EventLog:
         self._last = {}
         self._held = {}
         self.lines = 0
+        self.tap = None  # also hand each line to this (the host link), if set
 
-    def event(self, level, code, text, now=None):
+    def event(self, level, code, text, now=None, quiet=False):
         if now is None:
             now = self._board.ticks_us()
-        last = self._last.get(code)
-        if last is not None and diff(now, last) < self._quiet:
-            self._held[code] = self._held.get(code, 0) + 1
-            return
-        self._last[code] = now
-        held = self._held.pop(code, 0)
-        if held:
-            text = "%s (+%d more)" % (text, held)
+        if quiet:
+            last = self._last.get(code)
+            if last is not None and diff(now, last) < self._quiet:
+                self._held[code] = self._held.get(code, 0) + 1
+                return
+            self._last[code] = now
+            held = self._held.pop(code, 0)
+            if held:
+                text = "%s (+%d more)" % (text, held)
         line = "%d %s %s %s" % (now // 1000, level, code, text)
         self._board.console(line)
+        if self.tap is not None:
+            try:
+                self.tap(line)
+            except Exception:
+                pass  # a host link problem must not cost the event its flash copy
         self._append(line)
         self.lines += 1
 

@@ -3,10 +3,11 @@
     u32 t_us (device ticks)   u32 frame      u16 p_open (permille)
     u16 p_open2 (2x median)   u8 command     u8 mode     u16 faults
     i16 x (0.01 mm)           i16 force (0.1 N)          i16 duty
+    u16 link rejects (unauthenticated + replayed + malformed)  u16 corrupt frames
 """
 import struct
 
-FORMAT = "<IIHHBBHhhh"
+FORMAT = "<IIHHBBHhhhHH"
 SIZE = struct.calcsize(FORMAT)
 
 
@@ -14,10 +15,11 @@ class Telemetry:
     def __init__(self):
         self.buf = bytearray(SIZE)
 
-    def pack(self, t, frame, p_open, p_open2, command, mode, active, x_mm, force_n, duty):
+    def pack(self, t, frame, p_open, p_open2, command, mode, active, x_mm, force_n, duty,
+             rejects=0, corrupt=0):
         struct.pack_into(
             FORMAT, self.buf, 0, t, frame, p_open, p_open2, command, mode, active,
-            _i16(x_mm * 100), _i16(force_n * 10), duty,
+            _i16(x_mm * 100), _i16(force_n * 10), duty, rejects & 0xFFFF, corrupt & 0xFFFF,
         )
         return self.buf
 

@@ -140,6 +140,7 @@ def test_exception_in_step_goes_safe_and_loop_survives():
 def test_bad_payloads_counted_logged_no_motion():
     b = FakeBoard(_fresh("payload"))
     app = App(b, _cfg(mode="button", emg_mode=myo.EMG_RAW))
+    b.attach(app)
     _boot(app, b, 500)
     for n in (0, 3, 15, 17, 40):
         b.handler(0, bytes(n))
@@ -185,6 +186,7 @@ def test_emg_resumes_only_after_close_intent_then_opens():
     app = App(b, _cfg(mode="emg", emg_mode=myo.EMG_FILTERED))
     app.intent = _by_value(app)
     app.mode = MODE_EMG
+    b.attach(app)
     _stream(b, 0, 1500000, 100)  # the user asks to open before the device is ready
     _stream(b, 1500000, 2000000, 0)
     _stream(b, 2000000, 3000000, 100)
@@ -195,7 +197,7 @@ def test_emg_resumes_only_after_close_intent_then_opens():
     assert app.armed
     app.run(until=app.steps + 60)  # open intent: retract
     assert b.duty > 0 and b.x > 0.5
-    assert len(b.records) > 100
+    assert len(b.records()) > 100
     app.run(until=app.steps + 50)  # frames stopped at 3 s: timeout within 100 ms
     assert app.safety.active & faults.EMG_TIMEOUT
     assert b.duty <= 0

@@ -25,9 +25,23 @@ class FakeCell:
         return int(self.force * self.counts_per_n)
 
 
+class FakeCentral:
+    """Stands in for drivers.myo_central when a test feeds payloads itself."""
+
+    def __init__(self, up=True):
+        self.up = up
+
+    def poll(self, now):
+        return 5 if self.up else 6
+
+    def streaming(self):
+        return self.up
+
+
 class FakeBoard:
     PROFILE = "esp32s3"
     COUNTS_PER_MM = 200.0
+    DEVICE_ID = b"\x01\x02\x03\x04\x05\x06\x07\x08"
 
     def __init__(self, root=None):
         self.ROOT = root or tmpdir()
@@ -39,7 +53,8 @@ class FakeBoard:
         self.jammed = False
         self.loadcell = FakeCell()
         self.lines = []
-        self.records = []
+        self.tx = bytearray()
+        self.rx = b""
         self.handler = None
         self.myo_mode = None
         self.hooks = []  # (t_us, fn) run once when time passes t_us
@@ -73,15 +88,38 @@ class FakeBoard:
     def led(self, state):
         pass
 
-    def myo_start(self, mode, handler):
-        self.myo_mode = mode
-        self.handler = handler
+    def ble(self):
+        raise OSError(19)  # no radio on this board: tests attach FakeCentral
 
-    def telemetry(self, rec):
-        self.records.append(bytes(rec))
+    def serial_write(self, data):
+        self.tx.extend(data)
+        return len(data)
+
+    def serial_read(self, buf):
+        n = min(len(buf), len(self.rx))
+        buf[:n] = self.rx[:n]
+        self.rx = self.rx[n:]
+        return n
+
+    def attach(self, app, up=True):
+        """Let the test act as the armband: payloads go to app's IRQ handler."""
+        app.myo = FakeCentral(up)
+        self.handler = app._on_notify
 
     def console(self, line):
         self.lines.append(line)
+
+    def records(self):
+        """Telemetry records the app framed onto the serial link."""
+        from core import frames, link
+
+        d = frames.Decoder()
+        out = []
+        for b in self.tx:
+            n = d.feed(b)
+            if n >= 2 and d.body[1] == link.TELEMETRY:
+                out.append(bytes(d.body[2:n]))
+        return out
 
     def logged(self, word):
         return [ln for ln in self.lines if word in ln]

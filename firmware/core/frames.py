@@ -1,0 +1,120 @@
+"""Host-link framing: COBS-delimited frames with a CRC-16, decoded without raising.
+
+Wire: COBS(body + crc16_le(body)) followed by one 0x00. COBS keeps 0x00 out of the
+frame, so a receiver that lost bytes resynchronises at the next delimiter. The CRC is
+CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF), bitwise: no table in RAM. The same module
+runs on the device and on the host, so both ends frame bytes identically.
+"""
+from micropython import const
+
+MAX_BODY = const(250)  # one COBS block: a frame never needs more than one overhead code
+MAX_WIRE = const(254)
+
+OK = const(0)
+BAD_CRC = const(1)
+BAD_COBS = const(2)
+OVERSIZE = const(3)
+EMPTY = const(4)
+
+
+def crc16(buf, n, crc=0xFFFF):
+    for i in range(n):
+        crc ^= buf[i] << 8
+        for _ in range(8):
+            if crc & 0x8000:
+                crc = ((crc << 1) ^ 0x1021) & 0xFFFF
+            else:
+                crc = (crc << 1) & 0xFFFF
+    return crc
+
+
+def encode(body, n, out):
+    """Frame body[:n] into out; returns the wire length including the delimiter."""
+    if n > MAX_BODY:
+        raise ValueError("frame body too long")
+    crc = crc16(body, n)
+    code_at = 0
+    code = 1
+    w = 1
+    for i in range(n + 2):
+        if i < n:
+            b = body[i]
+        elif i == n:
+            b = crc & 0xFF
+        else:
+            b = crc >> 8
+        if b == 0:
+            out[code_at] = code
+            code_at = w
+            code = 1
+            w += 1
+        else:
+            out[w] = b
+            w += 1
+            code += 1
+    out[code_at] = code
+    out[w] = 0
+    return w + 1
+
+
+class Decoder:
+    """Feed wire bytes; complete frames come back one at a time, corrupt ones counted."""
+
+    def __init__(self):
+        self._raw = bytearray(MAX_WIRE + 1)
+        self.body = bytearray(MAX_WIRE)
+        self._n = 0
+        self._overflow = False
+        self.bad = 0  # frames dropped: CRC, COBS or size
+        self.frames = 0
+
+    def feed(self, byte):
+        """One wire byte. Returns the body length of a good frame just completed, or -1."""
+        if byte != 0:
+            if self._n < len(self._raw):
+                self._raw[self._n] = byte
+                self._n += 1
+            else:
+                self._overflow = True
+            return -1
+        n = self._n
+        self._n = 0
+        if self._overflow:
+            self._overflow = False
+            self.bad += 1
+            return -1
+        if n == 0:
+            return -1  # idle delimiters between frames
+        status, m = self._unstuff(n)
+        if status:
+            self.bad += 1
+            return -1
+        self.frames += 1
+        return m
+
+    def _unstuff(self, n):
+        raw = self._raw
+        body = self.body
+        r = 0
+        w = 0
+        while r < n:
+            code = raw[r]
+            end = r + code
+            if code == 0 or end > n:
+                return BAD_COBS, 0
+            r += 1
+            while r < end:
+                body[w] = raw[r]
+                w += 1
+                r += 1
+            if r < n and code < 0xFF:
+                body[w] = 0
+                w += 1
+        if w < 3:
+            return EMPTY, 0
+        m = w - 2
+        if m > MAX_BODY:
+            return OVERSIZE, 0
+        if crc16(body, m) != body[m] | (body[m + 1] << 8):
+            return BAD_CRC, 0
+        return OK, m

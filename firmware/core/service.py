@@ -1,0 +1,79 @@
+"""Answers host-link messages (core.link): information, configuration, host-commanded
+tendon, mode, model package info, event log. Authentication already happened in the
+link; this module only sees messages that passed it."""
+import json
+import struct
+
+from core import config, link
+from core.log import LOG_FILE
+
+_MODES = ("emg", "button", "host")
+_LIVE = ("l_open", "l_close")  # applied at once; the rest at the next boot
+
+
+def handle(app, ln, typ, body, start, end):
+    payload = memoryview(body)[start:end]
+    if typ == link.HELLO:
+        a = ln.auth
+        info = struct.pack("<B8s8sBBHI", link.VERSION, app.board.DEVICE_ID, a.nonce,
+                           1 if a.hmac is not None else 0, app.mode,
+                           app.safety.active | app.info, a.last)
+        ln.send(link.INFO, info + (app.model or "").encode())
+    elif typ == link.CONFIG_GET:
+        key = bytes(payload).decode()
+        if key not in app.cfg:
+            ln.nak(typ, link.R_MALFORMED)
+            return
+        ln.send(link.CONFIG, json.dumps({key: app.cfg[key]}).encode())
+    elif typ == link.CONFIG_SET:
+        changes = json.loads(bytes(payload).decode())
+        if not isinstance(changes, dict):
+            raise ValueError("config changes must be an object")
+        trial = dict(app.cfg)
+        if config._merge(trial, changes):
+            ln.nak(typ, link.R_MALFORMED)
+            return
+        app.cfg.update(trial)
+        if app.intent is not None:
+            app.intent.thresholds.l_open = app.cfg["l_open"]
+            app.intent.thresholds.l_close = app.cfg["l_close"]
+        config.save(app.board.ROOT, changes)
+        app.log.event("I", "CONFIG", "set %s over %s" % (",".join(changes), ln.name))
+        ln.ack(typ)
+    elif typ == link.MODE:
+        want = payload[0] if len(payload) == 1 else 255
+        if want >= len(_MODES) or (want == 0 and app.intent is None):
+            ln.nak(typ, link.R_DENIED)
+            return
+        app.set_mode(want)
+        ln.ack(typ)
+    elif typ == link.TENDON:
+        if len(payload) != 2:
+            raise ValueError("tendon target is u16 permille")
+        if app.mode != 2 or app.safety.safe():  # a fault holds the tendon released
+            ln.nak(typ, link.R_DENIED)
+            return
+        app.host_fraction = min(struct.unpack("<H", payload)[0], 1000) / 1000.0
+        ln.ack(typ)
+    elif typ == link.MODEL_INFO:
+        m = app.manifest or {}
+        summary = {k: m.get(k) for k in ("model_id", "format", "l_open", "l_close",
+                                          "median_window_s", "n_estimators")}
+        ln.send(link.MODEL, json.dumps(summary).encode())
+    elif typ == link.LOG_FETCH:
+        offset = struct.unpack("<I", payload)[0]
+        path = config._join(app.board.ROOT, LOG_FILE)
+        try:
+            with open(path, "rb") as f:
+                total = f.seek(0, 2)
+                f.seek(offset)
+                chunk = f.read(200)
+        except OSError:
+            total, chunk = 0, b""
+        ln.send(link.LOG_CHUNK, struct.pack("<II", offset, total) + chunk)
+    elif typ == link.PROVISION:
+        ln.auth.provision(bytes(payload))
+        app.log.event("I", "PROVISION", "device secret set over %s" % ln.name)
+        ln.ack(typ)
+    else:
+        ln.nak(typ, link.R_UNKNOWN)

@@ -1,0 +1,69 @@
+"""The emulated board's USB serial port, as a pseudo-terminal the host opens with pyserial.
+
+The firmware's serial bytes travel over the lockstep link; this side writes them to the
+pty master and reads whatever the host wrote to the slave. Bytes the host has not read
+yet stay queued here (USB flow control), so nothing is lost while the host keeps up.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import termios
+import tty
+
+
+class SerialPort:
+    def __init__(self, pty: bool = True) -> None:
+        self.path: str | None = None
+        self._master: int | None = None
+        self._slave: int | None = None
+        self._backlog = bytearray()
+        self.written = 0
+        if pty:
+            self._master, self._slave = os.openpty()
+            tty.setraw(self._slave, termios.TCSANOW)  # no echo, no newline translation
+            os.set_blocking(self._master, False)
+            self.path = os.ttyname(self._slave)
+
+    def device_wrote(self, data: bytes) -> None:
+        self.written += len(data)
+        if self._master is None:
+            return
+        self._backlog.extend(data)
+        self._flush()
+
+    def _flush(self) -> None:
+        while self._backlog and self._master is not None:
+            try:
+                n = os.write(self._master, self._backlog[:4096])
+            except BlockingIOError:
+                return
+            except OSError as e:
+                if e.errno == errno.EIO:  # no host has the port open
+                    self._backlog.clear()
+                    return
+                raise
+            del self._backlog[:n]
+
+    def host_wrote(self, limit: int) -> bytes:
+        if self._master is None:
+            return b""
+        self._flush()
+        try:
+            return os.read(self._master, limit)
+        except (BlockingIOError, OSError):
+            return b""
+
+    @property
+    def backlog(self) -> int:
+        return len(self._backlog)
+
+    def close(self) -> None:
+        for fd in (self._master, self._slave):
+            if fd is not None:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+        self._master = self._slave = None

@@ -1,0 +1,595 @@
+"""``orthosis``: the host training workbench (import, train, evaluate, report).
+
+Exit codes (stable, for scripts):
+
+    0  success
+    1  unexpected internal error (a bug: please report the traceback)
+    2  command-line usage error
+    3  malformed input file (the message names file and line)
+    4  input refused: well formed but unusable (single class, too few cycles, EMG mode
+       mismatch, limits above the board profile, ...)
+    5  output not written: it exists (use --force) or cannot be written
+
+On any non-zero exit nothing is written: every output is assembled in a temporary
+location beside its destination and moved into place only when complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+import traceback
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from host import evaluate as ev
+from host import labels as lb
+from host import report as rp
+from host import session as se
+from host import thresholds as th
+from host.datasets import RecordingError
+from host.firmware import use_firmware
+
+use_firmware()
+from core import config, features, intent, profiles  # noqa: E402
+
+EXIT_OK = 0
+EXIT_INTERNAL = 1
+EXIT_USAGE = 2
+EXIT_INPUT = 3
+EXIT_REFUSED = 4
+EXIT_OUTPUT = 5
+
+EXIT_CODES = __doc__.split("Exit codes (stable, for scripts):")[1].split("On any")[0]
+
+
+class OutputError(Exception):
+    pass
+
+
+def _say(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def _err(msg: str) -> None:
+    print(f"orthosis: error: {msg}", file=sys.stderr, flush=True)
+
+
+# ------------------------------------------------------------------------------ output
+
+
+@contextmanager
+def staged_dir(dest: Path, force: bool) -> Iterator[Path]:
+    """Yield an empty temporary folder beside ``dest``; on success it becomes ``dest``
+    (replacing it only with ``force``), on failure it vanishes."""
+    dest = Path(dest)
+    if dest.exists() and not force:
+        raise OutputError(f"{dest}: already exists (use --force to replace it)")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.tmp-", dir=dest.parent))
+    try:
+        yield tmp
+        if dest.exists():
+            old = dest.with_name(f".{dest.name}.old-{os.getpid()}")
+            os.replace(dest, old)
+            os.replace(tmp, dest)
+            if old.is_dir():
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                old.unlink()
+        else:
+            os.replace(tmp, dest)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _permille(x: float | None, name: str) -> int | None:
+    if x is None:
+        return None
+    if not 0.0 <= x <= 1.0:
+        raise th.Refused(f"{name} must be a fraction in 0..1 (e.g. 0.65), got {x}")
+    return int(round(x * intent.Q))
+
+
+def _unique(names: Sequence[str]) -> list[str]:
+    seen: dict[str, int] = {}
+    out = []
+    for n in names:
+        k = seen.get(n, 0)
+        seen[n] = k + 1
+        out.append(n if k == 0 else f"{n}-{k + 1}")
+    return out
+
+
+def _progress(args: argparse.Namespace) -> bool | None:
+    return False if args.quiet else None
+
+
+# ------------------------------------------------------------------------------ import
+
+
+def _expand(src: Path) -> list[Path]:
+    """A folder of session folders (e.g. the myo-readings root) stands for its sessions."""
+    if src.is_dir() and not any((src / f"{g}.txt").is_file() for g in (0, 2, 7)) \
+            and not list(src.glob(f"*{se.SUFFIX}")):
+        subs = sorted(p for p in src.iterdir() if p.is_dir() and all(
+            (p / f"{g}.txt").is_file() for g in (0, 2, 7)))
+        if subs:
+            return subs
+    return [src]
+
+
+def _meta_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    out = {}
+    for key in ("subject", "arm", "armband_orientation", "date", "firmware_version",
+                "model_version"):
+        v = getattr(args, key, None)
+        if v is not None:
+            out[key] = v
+    return out
+
+
+def _load_all(paths: Sequence[Path], meta: dict[str, Any] | None = None,
+              progress: bool | None = None) -> list[se.Session]:
+    from tqdm import tqdm
+    srcs = [p for src in paths for p in _expand(Path(src))]
+    return [se.load_any(p, meta) for p in tqdm(srcs, desc="reading", unit="session",
+                                               leave=False, disable=_disable(progress, srcs))]
+
+
+def _disable(progress: bool | None, items: Sequence[Any]) -> bool | None:
+    if progress is False or len(items) < 2:
+        return True
+    return None
+
+
+def _describe(s: se.Session) -> str:
+    n_open = int(np.sum(s.instruction == lb.INSTRUCTION_CODES["open"]))
+    dev = "with device" if s.has_device else "no device"
+    return (f"{s.name}: subject {s.subject}, {len(s)} rows, {s.rec.duration_s:.1f} s, "
+            f"EMG mode {s.rec.emg_mode:#04x} at {s.rec.rate_hz:g} Hz, {dev}, "
+            f"{100 * n_open / max(1, len(s)):.0f} % open instruction")
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    sessions = _load_all(args.sources, _meta_overrides(args), _progress(args))
+    for s in sessions:
+        _say(f"ok  {_describe(s)}")
+        if s.rec.note and "interrupted write" in s.rec.note:
+            _say(f"    note: {s.rec.note}")
+    if args.out is None:
+        _say(f"{len(sessions)} session(s) valid; nothing written (no --out)")
+        return EXIT_OK
+    out = Path(args.out)
+    names = _unique([s.name for s in sessions])
+    targets = [out / f"{n}{se.SUFFIX}" for n in names]
+    clash = [t for t in targets if t.exists()]
+    if clash and not args.force:
+        raise OutputError(f"{clash[0]}: already exists (use --force to replace it)")
+    texts = [se.dumps(s) for s in sessions]  # everything serialises before anything is written
+    out.mkdir(parents=True, exist_ok=True)
+    staged: list[tuple[Path, Path]] = []
+    try:
+        for t, text in zip(targets, texts, strict=True):
+            fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=se.SUFFIX, dir=out)
+            with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
+                f.write(text)
+            staged.append((Path(tmp), t))
+        for tmp, t in staged:
+            os.replace(tmp, t)
+            _say(f"wrote {t}")
+    finally:
+        for tmp, _ in staged:
+            tmp.unlink(missing_ok=True)
+    return EXIT_OK
+
+
+# ------------------------------------------------------------------------------- train
+
+
+def _limits(args: argparse.Namespace) -> th.Limits:
+    prof = th.Limits.for_profile(args.profile)
+    want = th.Limits(args.trees or prof.trees, args.depth or prof.depth, args.nodes or prof.nodes)
+    if not want.within(prof):
+        raise th.Refused(f"forest {want.as_dict()} exceeds the {args.profile} profile's "
+                         f"limits {prof.as_dict()}: it would not fit the device")
+    if min(want.trees, want.depth, want.nodes) < 1:
+        raise th.Refused(f"forest limits must be positive, got {want.as_dict()}")
+    return want
+
+
+def _frames(sessions: Sequence[se.Session], scheme: str) -> list[ev.SessionFrames]:
+    modes = {s.rec.emg_mode for s in sessions}
+    if len(modes) != 1:
+        raise th.Refused(f"cannot train on a mix of EMG modes {sorted(modes)}")
+    return [ev.session_frames(s, scheme) for s in sessions]
+
+
+def manifest_extra(emg_mode: int, l_open: int, l_close: int,
+                   training: dict[str, Any]) -> dict[str, Any]:
+    """Feature spec, control parameters and provenance the package carries to the device."""
+    return {
+        "features": {"emg_mode": emg_mode, "rate_hz": ev.FRAME_HZ,
+                     "channels": list(range(features.CHANNELS)),
+                     "envelope_window": features.DEFAULT_WINDOW},
+        "l_open": int(l_open), "l_close": int(l_close),
+        "median_window_s": config.DEFAULTS["median_window_s"],
+        "training": training,
+    }
+
+
+def _model_id(sessions: Sequence[se.Session], tr: th.Trained) -> str:
+    h = hashlib.sha256()
+    for s in tr.streams:
+        h.update(s.X.tobytes())
+        h.update(s.labels.tobytes())
+    h.update(f"{tr.limits}{tr.seed}{tr.l_open}{tr.l_close}".encode())
+    subjects = "+".join(sorted({s.subject for s in sessions}))
+    return (f"{subjects}-rf{tr.limits.trees}d{tr.limits.depth}n{tr.limits.nodes}"
+            f"s{tr.seed}-{h.hexdigest()[:8]}")
+
+
+def training_report(sessions: Sequence[se.Session], tr: th.Trained, profile: str,
+                    model_id: str, forest: dict[str, int], seconds: float) -> dict[str, Any]:
+    labs = np.concatenate([s.labels for s in tr.streams])
+    point = tr.choice.point
+    return {
+        "model_id": model_id,
+        "profile": profile,
+        "limits": tr.limits.as_dict(),
+        "seed": tr.seed,
+        "forest": forest,
+        "sessions": [{"name": s.name, "source": s.rec.source, "subject": s.subject,
+                      "labelling": f.scheme, "rows": len(s), "frames": len(f),
+                      "duration_s": s.rec.duration_s, "cycles": len(th.cycle_bounds(f.labels))}
+                     for s, f in zip(sessions, tr.streams, strict=True)],
+        "frames": {"labelled": int(np.sum(labs != lb.UNLABELLED)),
+                   "open": int(np.sum(labs == 1)), "close": int(np.sum(labs == 0)),
+                   "unlabelled": int(np.sum(labs == lb.UNLABELLED))},
+        "cv": {"cycles": len(tr.cv.cycles), "folds": tr.cv.folds,
+               "training_frames_per_fold": tr.cv.fold_sizes},
+        "thresholds": {
+            "l_open": tr.l_open / intent.Q, "l_close": tr.l_close / intent.Q,
+            "l_open_permille": tr.l_open, "l_close_permille": tr.l_close,
+            "l_open_source": tr.l_open_source, "l_close_source": tr.l_close_source,
+            "reason": tr.choice.reason, "feasible_pairs": tr.choice.feasible,
+            "chosen": point.as_dict(), "grid": [p.as_dict() for p in tr.points],
+        },
+        "seconds": round(seconds, 3),
+    }
+
+
+def run_train(sessions: Sequence[se.Session], args: argparse.Namespace
+              ) -> tuple[th.Trained, dict[str, Any]]:
+    """Everything `train` computes, nothing written (the benchmark times this)."""
+    t0 = time.perf_counter()
+    limits = _limits(args)
+    streams = _frames(sessions, args.labelling)
+    tr = th.train(streams, limits, seed=args.seed, folds=args.folds,
+                  l_open=_permille(args.l_open, "--l-open"),
+                  l_close=_permille(args.l_close, "--l-close"), progress=_progress(args))
+    from codegen.export import forest_stats
+    forest = forest_stats(tr.model)
+    model_id = _model_id(sessions, tr)
+    rep = training_report(sessions, tr, args.profile, model_id, forest,
+                          time.perf_counter() - t0)
+    return tr, rep
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    sessions = _load_all(args.sessions, None, _progress(args))
+    tr, rep = run_train(sessions, args)
+    th_ = rep["thresholds"]
+    _say(f"trained {rep['model_id']}: {rep['forest']['n_estimators']} trees, depth "
+         f"{rep['forest']['max_depth']}, {rep['forest']['n_nodes']} nodes on "
+         f"{rep['frames']['labelled']} frames")
+    _say(f"L_O = {th_['l_open']:.3f} ({th_['l_open_source']}), L_C = {th_['l_close']:.3f} "
+         f"({th_['l_close_source']}): cross-validated {th_['chosen']['correct']}/"
+         f"{th_['chosen']['events']} correct events, {th_['chosen']['sustained_spurious']} "
+         "spurious during sustained intent")
+    from codegen.export import export_forest
+    with staged_dir(Path(args.out), args.force) as tmp:
+        pkg = export_forest(tr.model, tmp / "package", model_id=rep["model_id"],
+                            extra_manifest=manifest_extra(
+                                sessions[0].rec.emg_mode, tr.l_open, tr.l_close, {
+                                    "sessions": [s["name"] for s in rep["sessions"]],
+                                    "profile": rep["profile"], "seed": rep["seed"],
+                                    "labelling": sorted({s["labelling"]
+                                                         for s in rep["sessions"]}),
+                                }))
+        rep["package"] = {"model.mpy_bytes": pkg.manifest["files"]["model.mpy"]["bytes"]}
+        traces = []
+        for k, (s, fr) in enumerate(zip(sessions, tr.streams, strict=True), start=1):
+            tc = tr.cv_trace(k - 1)
+            m = ev.score(tc["command"], tc["labels"], tc["t_s"])
+            png = f"cv-{k}.png"
+            rp.trace_figure(tmp / png, t_s=tc["t_s"], labels=tc["labels"],
+                            command=tc["command"], p_open2=tc["p_open2"], emg_t=s.rec.t_s,
+                            emg=s.rec.emg, events=m["events"], l_open=tr.l_open,
+                            l_close=tr.l_close,
+                            title=f"{s.name}: cross-validated (held-out cycles), "
+                                  f"L_O={tr.l_open / 1000:.2f} L_C={tr.l_close / 1000:.2f}")
+            traces.append({"name": fr.name, "figure": png, "metrics": m})
+        rep["cv_traces"] = traces
+        rp.grid_figure(tmp / "grid.png", th_["grid"], th_["chosen"])
+        (tmp / "report.json").write_text(json.dumps(rep, indent=1) + "\n")
+        (tmp / "report.md").write_text(rp.training_markdown(rep))
+    _say(f"wrote {args.out}/ (package/, report.md, report.json, grid.png, cv-*.png)")
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------- evaluate
+
+
+def _save_trace(path: Path, e: ev.Evaluation) -> None:
+    np.savez_compressed(
+        path, t_s=e.frames.t_s, labels=e.frames.labels, command=e.run.command,
+        p_open=e.run.p_open, p_open2=e.run.p_open2, emg_t=e.session.rec.t_s,
+        emg=e.session.rec.emg.astype(np.int32), l_open=e.l_open, l_close=e.l_close)
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    pkg = ev.load_package(args.model)
+    sessions = _load_all(args.sessions, None, _progress(args))
+    lo = _permille(args.l_open, "--l-open")
+    lc = _permille(args.l_close, "--l-close")
+    results = [ev.evaluate(pkg, s, l_open=lo, l_close=lc, scheme=args.labelling)
+               for s in sessions]
+    names = _unique([r.session.name for r in results])
+    out_json = []
+    for name, r in zip(names, results, strict=True):
+        m = r.metrics
+        lat = m["median_latency_s"]
+        _say(f"{name}: accuracy {100 * m['accuracy']:.1f} %, correct events "
+             f"{m['n_correct']}/{m['n_events']}, median latency "
+             f"{'n/a' if lat is None else f'{1000 * lat:.0f} ms'}, spurious "
+             f"{m['spurious_changes_per_min']:.2f}/min "
+             f"(L_O={r.l_open / 1000:.2f} L_C={r.l_close / 1000:.2f}, {r.frames.scheme})")
+        j = r.to_json()
+        j["name"] = name
+        out_json.append(j)
+    if args.json:
+        print(json.dumps(out_json, indent=1))
+    if args.out is not None:
+        with staged_dir(Path(args.out), args.force) as tmp:
+            for name, r, j in zip(names, results, out_json, strict=True):
+                d = tmp / name
+                d.mkdir()
+                (d / "evaluation.json").write_text(json.dumps(j, indent=1) + "\n")
+                _save_trace(d / "trace.npz", r)
+        _say(f"wrote {args.out}/ ({len(results)} evaluation(s))")
+    return EXIT_OK
+
+
+# ------------------------------------------------------------------------------ report
+
+
+def _find_evaluations(paths: Sequence[Path]) -> list[Path]:
+    found: list[Path] = []
+    for p in paths:
+        p = Path(p)
+        if p.is_file() and p.name == "evaluation.json":
+            found.append(p.parent)
+        elif (p / "evaluation.json").is_file():
+            found.append(p)
+        elif p.is_dir():
+            found += sorted(q.parent for q in p.rglob("evaluation.json"))
+        else:
+            raise FileNotFoundError(f"{p}: no such file or folder")
+    if not found:
+        raise FileNotFoundError(f"no evaluation.json under {', '.join(map(str, paths))} "
+                                "(run `orthosis evaluate ... --out DIR` first)")
+    return found
+
+
+def _read_evaluation(d: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    f = d / "evaluation.json"
+    try:
+        j = json.loads(f.read_text())
+        tr = np.load(d / "trace.npz")
+        return j, {k: tr[k] for k in tr.files}
+    except (ValueError, OSError, KeyError) as e:
+        raise RecordingError(f, 1, f"unreadable evaluation: {e}") from None
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+    dirs = _find_evaluations(args.evaluations)
+    loaded = [_read_evaluation(d) for d in dirs]
+    names = _unique([j.get("name", d.name) for (j, _), d in zip(loaded, dirs, strict=True)])
+    with staged_dir(Path(args.out), args.force) as tmp:
+        lines = ["# Evaluation report", "", "## Table II (this run)", "",
+                 rp.table2([j for j, _ in loaded]), ""]
+        for name, (j, tr) in tqdm(list(zip(names, loaded, strict=True)), desc="figures",
+                                  unit="fig", leave=False,
+                                  disable=_disable(_progress(args), loaded)):
+            png = f"{name}.png"
+            rp.trace_figure(tmp / png, t_s=tr["t_s"], labels=tr["labels"],
+                            command=tr["command"], p_open2=tr["p_open2"], emg_t=tr["emg_t"],
+                            emg=tr["emg"], events=j["metrics"].get("events", []),
+                            l_open=int(tr["l_open"]), l_close=int(tr["l_close"]),
+                            title=f"{name} (subject {j.get('subject')}, model "
+                                  f"{j.get('model_id')}, {j.get('labelling')})")
+            lines += [f"## {name}", "", f"model {j.get('model_id')}, L_O={j['l_open']:.2f}, "
+                      f"L_C={j['l_close']:.2f}, labelling {j.get('labelling')}", "",
+                      rp.metrics_markdown(j["metrics"]), f"![{name}]({png})", ""]
+        (tmp / "table2.md").write_text(rp.table2([j for j, _ in loaded]))
+        (tmp / "table2.csv").write_text(rp.table2_csv([j for j, _ in loaded]))
+        (tmp / "report.md").write_text("\n".join(lines))
+    _say(f"wrote {args.out}/ (report.md, table2.md, table2.csv, {len(loaded)} figure(s))")
+    _say(rp.table2([j for j, _ in loaded]).rstrip())
+    return EXIT_OK
+
+
+# ------------------------------------------------------------------------------ example
+
+
+def cmd_example(args: argparse.Namespace) -> int:
+    src = Path(args.source)
+    if not all((src / f"{g}.txt").is_file() for g in (0, 2, 7)):
+        raise FileNotFoundError(f"{src}: not a myo-readings session folder (0.txt, 2.txt, 7.txt)")
+    s = se.protocol_session(src, repeats=args.repeats, seed=args.seed)
+    out = Path(args.out)
+    se.write_session(out, s, overwrite=args.force)
+    _say(f"wrote {out}: {_describe(s)} (synthetic: real EMG, simulated device)")
+    return EXIT_OK
+
+
+# -------------------------------------------------------------------------------- main
+
+
+def _threshold_args(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--l-open", type=float, metavar="L_O",
+                   help=f"open threshold as a fraction 0..1 (e.g. 0.7); {what}")
+    p.add_argument("--l-close", type=float, metavar="L_C",
+                   help=f"close threshold as a fraction 0..1; {what}")
+
+
+def _labelling_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--labelling", choices=["auto", *lb.SCHEMES], default="auto",
+                   help="auto: Table I when the session carries device state, plain "
+                        "(open -> O, relax/close -> C) otherwise (default auto)")
+
+
+def parser() -> argparse.ArgumentParser:
+    fmt = argparse.RawDescriptionHelpFormatter
+    ap = argparse.ArgumentParser(
+        prog="orthosis", formatter_class=fmt,
+        description="Host training workbench for the EMG hand orthosis: import sessions, "
+                    "train a model with thresholds, evaluate it, report figures and tables.",
+        epilog="exit codes:" + EXIT_CODES)
+    ap.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser(
+        "import", formatter_class=fmt, epilog="exit codes:" + EXIT_CODES,
+        help="read and validate recordings; write them in the session format",
+        description="Read recordings in any supported format (myo-readings session folders "
+                    "or gesture files, a folder of such folders, ROAM-EMG/ChatEMG CSV, the "
+                    "project's *.session.csv), validate them, and with --out write each as "
+                    "OUT/<name>.session.csv (docs/session-format.md).")
+    p.add_argument("sources", nargs="+", type=Path, metavar="SOURCE")
+    p.add_argument("--out", type=Path, help="folder for the session files (default: only "
+                                            "validate)")
+    p.add_argument("--force", action="store_true", help="replace existing session files")
+    for key, text in (("subject", "subject id"), ("arm", "arm (left/right)"),
+                      ("armband_orientation", "how the armband sits"),
+                      ("date", "recording date (ISO 8601)"),
+                      ("firmware_version", "firmware version"),
+                      ("model_version", "model version")):
+        p.add_argument(f"--{key.replace('_', '-')}", dest=key, help=f"set metadata: {text}")
+    p.set_defaults(func=cmd_import)
+
+    p = sub.add_parser(
+        "train", formatter_class=fmt, epilog="exit codes:" + EXIT_CODES,
+        help="label, train, choose thresholds, write model package and training report",
+        description="Label the session(s) (Table I or plain), choose L_O and L_C by "
+                    "cross-validation over the open/close cycles (unless given), fit a "
+                    "seeded random forest within the board profile's size limits, and write "
+                    "OUT/package/ (model.mpy, model.py, manifest.json with the thresholds), "
+                    "OUT/report.md, report.json, grid.png and cv-*.png.")
+    p.add_argument("sessions", nargs="+", type=Path, metavar="SESSION")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--force", action="store_true", help="replace an existing output folder")
+    p.add_argument("--profile", choices=sorted(profiles.PROFILES), default="esp32s3",
+                   help="board profile whose forest limits apply (default esp32s3)")
+    p.add_argument("--trees", type=int, help="fewer trees than the profile allows")
+    p.add_argument("--depth", type=int, help="smaller depth than the profile allows")
+    p.add_argument("--nodes", type=int, help="fewer nodes than the profile allows")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--folds", type=int, default=th.DEFAULT_FOLDS,
+                   help=f"cross-validation folds over cycles (default {th.DEFAULT_FOLDS}; "
+                        "capped at the number of cycles = leave-one-cycle-out)")
+    _threshold_args(p, "overrides the cross-validated choice")
+    _labelling_arg(p)
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser(
+        "evaluate", formatter_class=fmt, epilog="exit codes:" + EXIT_CODES,
+        help="run a trained model over other sessions and report the metrics",
+        description="Run the model package (the generated model.py under the firmware's "
+                    "own feature, filter and threshold code) over each session and print "
+                    "accuracy, correct events (850 ms), latency, spurious changes per "
+                    "minute and the confusion; with --out write OUT/<session>/"
+                    "evaluation.json and trace.npz for `orthosis report`.")
+    p.add_argument("model", type=Path, metavar="MODEL",
+                   help="training output folder or its package/ folder")
+    p.add_argument("sessions", nargs="+", type=Path, metavar="SESSION")
+    p.add_argument("--out", type=Path, help="output folder")
+    p.add_argument("--force", action="store_true", help="replace an existing output folder")
+    p.add_argument("--json", action="store_true", help="also print the results as JSON")
+    _threshold_args(p, "overrides the package's value")
+    _labelling_arg(p)
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser(
+        "report", formatter_class=fmt, epilog="exit codes:" + EXIT_CODES,
+        help="figures and a Table II for one or many evaluations",
+        description="Read evaluation folders written by `orthosis evaluate --out` (or "
+                    "folders holding them) and write OUT/report.md, one PNG per session "
+                    "(ground truth, command, filtered p_open; 8 EMG channels with events) "
+                    "and OUT/table2.md / table2.csv shaped like the paper's Table II.")
+    p.add_argument("evaluations", nargs="+", type=Path, metavar="EVALUATION")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--force", action="store_true", help="replace an existing output folder")
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser(
+        "example", formatter_class=fmt, epilog="exit codes:" + EXIT_CODES,
+        help="write a synthetic protocol session (real EMG, simulated device) to try things",
+        description="Build a session shaped like the paper's training protocol with the "
+                    "device (relax/open/close x extended/retracting/retracted/extending, "
+                    "about 22.5 s per repeat) from the real EMG of a myo-readings session "
+                    "folder, with simulated device state, tendon position and force.")
+    p.add_argument("source", type=Path, metavar="MYO_SESSION_FOLDER")
+    p.add_argument("--out", type=Path, required=True, help="the .session.csv to write")
+    p.add_argument("--repeats", type=int, default=2, help="protocol repeats (default 2: 45 s)")
+    p.add_argument("--seed", type=int, default=0, help="force-noise seed (default 0)")
+    p.add_argument("--force", action="store_true", help="replace an existing file")
+    p.set_defaults(func=cmd_example)
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = parser()
+    try:
+        args = ap.parse_args(argv)
+    except SystemExit as e:  # --help (0) or a usage error (2)
+        return int(e.code or 0)
+    func: Callable[[argparse.Namespace], int] = args.func
+    try:
+        return func(args)
+    except RecordingError as e:
+        _err(str(e))
+        return EXIT_INPUT
+    except FileNotFoundError as e:
+        _err(str(e))
+        return EXIT_INPUT
+    except th.Refused as e:
+        _err(f"refused: {e}")
+        return EXIT_REFUSED
+    except (OutputError, FileExistsError, PermissionError) as e:
+        _err(str(e))
+        return EXIT_OUTPUT
+    except KeyboardInterrupt:
+        _err("interrupted; nothing written")
+        return 130
+    except Exception:
+        traceback.print_exc()
+        _err("internal error (the traceback above); nothing written")
+        return EXIT_INTERNAL
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,252 @@
+"""Host side of the device link: the same frames and MACs as the firmware (core.frames,
+core.link, core.auth, imported), over USB serial with pyserial or over BLE with bleak.
+
+    with DeviceLink(SerialTransport("/dev/ttyACM0"), key=secret) as dev:
+        dev.hello()
+        dev.set_mode("host")
+        dev.tendon(0.5)
+"""
+
+from __future__ import annotations
+
+import queue
+import struct
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+from host.firmware import use_firmware
+
+use_firmware()
+from core import auth, faults, frames, link, telemetry  # noqa: E402
+
+MODES = {"emg": 0, "button": 1, "host": 2}
+REASONS = {link.R_VERSION: "protocol version", link.R_MALFORMED: "malformed",
+           link.R_UNAUTH: "not authenticated", link.R_REPLAY: "replayed",
+           link.R_UNKNOWN: "unknown message", link.R_DENIED: "refused in this state",
+           link.R_NOKEY: "device not provisioned"}
+
+
+class LinkError(RuntimeError):
+    pass
+
+
+class Refused(LinkError):
+    def __init__(self, typ: int, reason: int):
+        self.typ = typ
+        self.reason = reason
+        super().__init__(f"device refused message {typ:#04x}: {REASONS.get(reason, reason)}")
+
+
+class Transport(Protocol):
+    def write(self, data: bytes) -> None: ...
+    def read(self) -> bytes: ...  # whatever arrived, b"" after a short wait
+    def close(self) -> None: ...
+
+
+class SerialTransport:
+    """USB CDC (or the emulator's pty) through pyserial."""
+
+    def __init__(self, port: str, baudrate: int = 115200, timeout: float = 0.02):
+        import serial  # pyserial
+
+        self._s = serial.Serial(port, baudrate=baudrate, timeout=timeout)
+
+    def write(self, data: bytes) -> None:
+        self._s.write(data)
+
+    def read(self) -> bytes:
+        n = self._s.in_waiting
+        return self._s.read(n if n else 1)
+
+    def close(self) -> None:
+        self._s.close()
+
+
+@dataclass(frozen=True)
+class Info:
+    version: int
+    device_id: bytes
+    nonce: bytes
+    provisioned: bool
+    mode: int
+    faults: int
+    last_counter: int
+    model: str
+
+
+def parse_info(payload: bytes) -> Info:
+    fmt = "<B8s8sBBHI"
+    head = struct.calcsize(fmt)
+    if len(payload) < head:
+        raise LinkError(f"INFO too short ({len(payload)} bytes)")
+    v, dev, nonce, prov, mode, faults, last = struct.unpack_from(fmt, payload)
+    return Info(v, dev, nonce, bool(prov), mode, faults, last, payload[head:].decode())
+
+
+class DeviceLink:
+    def __init__(self, transport: Transport, key: bytes | None = None, timeout: float = 3.0):
+        self.transport = transport
+        self.timeout = timeout
+        self._hmac = auth.Hmac(key) if key is not None else None
+        self.info: Info | None = None
+        self.counter = 0
+        self.telemetry: list[tuple] = []
+        self.logs: list[str] = []
+        self.on_telemetry: Callable[[tuple], None] | None = None
+        self.error: Exception | None = None
+        self._replies: queue.Queue[tuple[int, bytes]] = queue.Queue()
+        self._decoder = frames.Decoder()
+        self._wire = bytearray(frames.MAX_WIRE + 1)
+        self._stop = threading.Event()
+        self._reader = threading.Thread(target=self._read_loop, daemon=True)
+        self._reader.start()
+        self._lock = threading.Lock()
+
+    def __enter__(self) -> DeviceLink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._reader.join(timeout=2)
+        self.transport.close()
+
+    # receiving ---------------------------------------------------------------------------
+
+    def _read_loop(self) -> None:
+        d = self._decoder
+        while not self._stop.is_set():
+            try:
+                data = self.transport.read()
+            except Exception as e:  # port gone (device unplugged, emulator stopped)
+                self.error = e
+                return
+            for b in data:
+                n = d.feed(b)
+                if n >= 2:
+                    self._dispatch(d.body[1], bytes(d.body[2:n]))
+
+    def _dispatch(self, typ: int, payload: bytes) -> None:
+        if typ == link.TELEMETRY:
+            rec = telemetry.unpack(payload)
+            self.telemetry.append(rec)
+            if self.on_telemetry is not None:
+                self.on_telemetry(rec)
+        elif typ == link.LOG_LINE:
+            self.logs.append(payload.decode(errors="replace"))
+        else:
+            self._replies.put((typ, payload))
+
+    @property
+    def corrupt_frames(self) -> int:
+        return self._decoder.bad
+
+    # sending -----------------------------------------------------------------------------
+
+    def send_raw(self, body: bytes) -> None:
+        """Frame one message body and write it (tests use this to replay or forge)."""
+        w = frames.encode(body, len(body), self._wire)
+        self.transport.write(bytes(self._wire[:w]))
+
+    def signed(self, typ: int, inner: bytes = b"") -> bytes:
+        """The body of an authenticated message, taking the next counter value."""
+        if self._hmac is None or self.info is None:
+            raise LinkError("no device secret or no HELLO yet: cannot authenticate")
+        self.counter += 1
+        return link.body(typ, link.sign(self._hmac, self.info.nonce, typ, self.counter, inner))
+
+    def request(self, body: bytes, expect: tuple[int, ...]) -> tuple[int, bytes]:
+        typ = body[1]
+        with self._lock:
+            while not self._replies.empty():
+                self._replies.get_nowait()
+            self.send_raw(body)
+            deadline = time.monotonic() + self.timeout
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise LinkError(f"no answer to message {typ:#04x} in {self.timeout} s")
+                try:
+                    rtyp, payload = self._replies.get(timeout=left)
+                except queue.Empty:
+                    continue
+                if rtyp == link.NAK and payload[:1] == bytes((typ,)):
+                    raise Refused(typ, payload[1])
+                if rtyp in expect and (rtyp != link.ACK or payload[:1] == bytes((typ,))):
+                    return rtyp, payload
+
+    # the device's operations -------------------------------------------------------------------
+
+    def hello(self) -> Info:
+        _, payload = self.request(link.body(link.HELLO), (link.INFO,))
+        self.info = parse_info(payload)
+        self.counter = max(self.counter, self.info.last_counter)
+        return self.info
+
+    def provision(self, key: bytes) -> None:
+        """Set the device secret (first time: USB only; later: authenticated by the old)."""
+        if self.info is None:
+            self.hello()
+        assert self.info is not None
+        body = (self.signed(link.PROVISION, key) if self.info.provisioned and self._hmac
+                else link.body(link.PROVISION, key))
+        self.request(body, (link.ACK,))
+        self._hmac = auth.Hmac(key)
+        self.hello()
+
+    def wait_ready(self, timeout: float = 10.0) -> Info:
+        """HELLO until the device reports no safety fault (booted, load cell tared)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            info = self.hello()
+            if not info.faults & faults.SAFE_MASK or time.monotonic() > deadline:
+                return info
+            time.sleep(0.05)
+
+    def set_mode(self, mode: str) -> None:
+        self.request(self.signed(link.MODE, bytes((MODES[mode],))), (link.ACK,))
+
+    def tendon(self, fraction: float) -> None:
+        permille = round(min(max(fraction, 0.0), 1.0) * 1000)
+        self.request(self.signed(link.TENDON, struct.pack("<H", permille)), (link.ACK,))
+
+    def config_get(self, key: str) -> object:
+        import json
+
+        _, payload = self.request(link.body(link.CONFIG_GET, key.encode()), (link.CONFIG,))
+        return json.loads(payload)[key]
+
+    def config_set(self, **changes: object) -> None:
+        import json
+
+        inner = json.dumps(changes).encode()
+        self.request(self.signed(link.CONFIG_SET, inner), (link.ACK,))
+
+    def model_info(self) -> dict:
+        import json
+
+        _, payload = self.request(link.body(link.MODEL_INFO), (link.MODEL,))
+        return json.loads(payload)
+
+    def fetch_log(self) -> str:
+        out = bytearray()
+        while True:
+            _, payload = self.request(link.body(link.LOG_FETCH, struct.pack("<I", len(out))),
+                                      (link.LOG_CHUNK,))
+            _offset, total = struct.unpack_from("<II", payload)
+            out.extend(payload[8:])
+            if len(payload) == 8 or len(out) >= total:
+                return out.decode(errors="replace")
+
+
+def load_key(path: Path) -> bytes:
+    key = path.read_bytes()
+    if len(key) != auth.KEY_LEN:
+        raise LinkError(f"{path}: a device secret is {auth.KEY_LEN} bytes, found {len(key)}")
+    return key

@@ -1,0 +1,324 @@
+"""Offline evaluation on the firmware's own code: features (``core.features``), classifier
+adapter, median filter and thresholds (``core.intent.Intent``), imported, never
+re-implemented. A HIL run of the same stream issues the same commands frame for frame
+(``tests/test_evaluate.py``).
+
+Scoring follows ``shared/DESIGN.md`` (accuracy, correct events within 850 ms) through
+:mod:`host.metrics`, on the labelled frames only: frames that Table I leaves unlabelled
+are run through the filter like every other frame (the device sees them) but are left
+out of every score.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from host import labels as lb
+from host import metrics
+from host.datasets import EMG_MODE_RAW, Recording
+from host.firmware import use_firmware
+from host.session import Session
+
+use_firmware()
+from core import config, features, intent  # noqa: E402
+
+FRAME_HZ = 50
+WINDOW = intent.window_frames(config.DEFAULTS["median_window_s"], FRAME_HZ)  # 25 frames
+Score = Callable[[list], Sequence[float]]
+
+
+class Refused(ValueError):
+    """The input is well formed but cannot be used as asked (the message says why)."""
+
+
+@dataclass(frozen=True)
+class SessionFrames:
+    """A session's 50 Hz feature frames as the device computes them.
+
+    ``index[k]`` is the sample that completed frame ``k``; its instruction and device
+    state give the frame's label (``UNLABELLED`` where Table I has no entry)."""
+
+    X: np.ndarray  # (n, 8) int64
+    index: np.ndarray  # (n,) int
+    t_s: np.ndarray  # (n,) time of the completing sample
+    labels: np.ndarray  # (n,) int8: 1 OPEN, 0 CLOSE, -1 unlabelled
+    scheme: str  # "table1" or "plain"
+    name: str
+
+    def __len__(self) -> int:
+        return int(self.X.shape[0])
+
+    @property
+    def labelled(self) -> np.ndarray:
+        return self.labels != lb.UNLABELLED
+
+
+def recording_frames(rec: Recording,
+                     window: int = features.DEFAULT_WINDOW) -> tuple[np.ndarray, np.ndarray]:
+    """(X, index): the firmware's feature vectors for a recording and, for each, the
+    sample that completed it. Mode 0x03 goes through ``core.features.raw_to_frames``;
+    mode 0x01 frames are the features already."""
+    if rec.emg_mode == EMG_MODE_RAW:
+        rows, last = features.raw_to_frames(rec.emg.tolist(), window)
+        X = np.asarray(rows, dtype=np.int64).reshape(-1, features.CHANNELS)
+        return X, np.asarray(last, dtype=np.int64)
+    return rec.emg.astype(np.int64), np.arange(len(rec), dtype=np.int64)
+
+
+def session_frames(session: Session, scheme: str = "auto") -> SessionFrames:
+    X, idx = recording_frames(session.rec)
+    dev = session.device if session.has_device else None
+    try:
+        labs, used = lb.label(session.instruction, dev, scheme)
+    except ValueError as e:
+        raise Refused(f"{session.rec.source}: {e}") from None
+    return SessionFrames(X=X, index=idx, t_s=session.rec.t_s[idx], labels=labs[idx],
+                         scheme=used, name=session.name)
+
+
+# ------------------------------------------------------------------- firmware intent
+
+
+@dataclass(frozen=True)
+class OfflineRun:
+    """Per frame, what the device's Intent holds after the frame: the classifier's
+    p_open (permille), twice the filtered p_open (``p_open2``) and the command."""
+
+    p_open: np.ndarray
+    p_open2: np.ndarray
+    command: np.ndarray
+
+
+def run_intent(score: Score, open_index: int, X: np.ndarray, l_open: int, l_close: int,
+               window: int = WINDOW) -> OfflineRun:
+    """The frames through ``core.intent.Intent`` (classifier adapter, median filter,
+    thresholds), exactly as the firmware steps it."""
+    it = intent.Intent(intent.Classifier(score, open_index), window, l_open, l_close)
+    n = len(X)
+    p = np.empty(n, dtype=np.int64)
+    p2 = np.empty(n, dtype=np.int64)
+    cmd = np.empty(n, dtype=np.int8)
+    for k, row in enumerate(X.tolist()):
+        cmd[k] = it.step(row)
+        p[k] = it.p_open
+        p2[k] = it.p_open2
+    return OfflineRun(p_open=p, p_open2=p2, command=cmd)
+
+
+def _passthrough(row: list) -> list:
+    return row
+
+
+def run_intent_proba(proba: np.ndarray, open_index: int, l_open: int, l_close: int,
+                     window: int = WINDOW) -> OfflineRun:
+    """Like :func:`run_intent` when the class probabilities are already computed (a
+    batched ``predict_proba``): each row goes through the firmware's Classifier adapter
+    (permille rounding), filter and thresholds."""
+    return run_intent(_passthrough, open_index, np.asarray(proba, dtype=np.float64),
+                      l_open, l_close, window)
+
+
+def p_open_permille(proba: np.ndarray, open_index: int) -> np.ndarray:
+    """The firmware's permille rounding (``core.intent.Classifier.p_open``) of each row."""
+    clf = intent.Classifier(_passthrough, open_index)
+    return np.fromiter((clf.p_open(r) for r in np.asarray(proba).tolist()), dtype=np.int64,
+                       count=len(proba))
+
+
+def filtered(p_open: np.ndarray, window: int = WINDOW) -> tuple[np.ndarray, np.ndarray]:
+    """(p_open2, full) per frame from the firmware's Intent stepped on permille p_open:
+    everything the thresholds see, independent of the thresholds themselves."""
+    it = intent.Intent(None, window, intent.Q, intent.Q)
+    n = len(p_open)
+    p2 = np.empty(n, dtype=np.int64)
+    full = np.empty(n, dtype=bool)
+    for k, p in enumerate(np.asarray(p_open).tolist()):
+        it.step_p(p)
+        p2[k] = it.p_open2
+        full[k] = it.filter.full()
+    return p2, full
+
+
+def commands_for(p_open2: np.ndarray, full: np.ndarray, l_open: int, l_close: int) -> np.ndarray:
+    """Commands from a filtered stream under one threshold pair, with the firmware's
+    ``Thresholds.decide`` and Intent's rule (hold CLOSE until the window is full). Equal to
+    :func:`run_intent` with those thresholds (checked in ``tests/test_thresholds.py``);
+    used by the threshold grid, which filters once and thresholds many times."""
+    decide = intent.Thresholds(l_open, l_close).decide
+    out = np.empty(len(p_open2), dtype=np.int8)
+    cmd = intent.CLOSE
+    for k, (p2, f) in enumerate(zip(p_open2.tolist(), full.tolist(), strict=True)):
+        if f:
+            cmd = decide(p2, cmd)
+        out[k] = cmd
+    return out
+
+
+def offline_commands(score: Score, open_index: int, X: np.ndarray, window: int,
+                     l_open: int, l_close: int) -> np.ndarray:
+    """The same frames through the firmware's own intent code, under CPython."""
+    return run_intent(score, open_index, np.asarray(X), l_open, l_close, window).command.astype(
+        int)
+
+
+def ground_truth(rec: Recording, t0_us: int, t_us: np.ndarray) -> np.ndarray:
+    """Label (0 close / 1 open) in force at each device time, from the replay timeline."""
+    idx = np.clip(np.round((t_us - t0_us) / 1e6 * rec.rate_hz).astype(int), 0, len(rec) - 1)
+    return metrics.intent_to_label(rec.intent[idx])
+
+
+# ----------------------------------------------------------------------------- scoring
+
+
+def sustained_spurious(cmd: np.ndarray, gt: np.ndarray, t_s: np.ndarray,
+                       window_s: float = metrics.WINDOW_S) -> np.ndarray:
+    """Command changes *away from* the ground truth while the intent is sustained: at
+    least ``window_s`` after the latest ground-truth change (or the start of the record).
+    What the paper's thresholds must avoid ("no spurious errors during sustained hand
+    commands"). Late but correct changes are not counted here (they cost a correct
+    event instead)."""
+    c = np.asarray(cmd)
+    g = np.asarray(gt)
+    t = np.asarray(t_s, dtype=np.float64)
+    if c.size < 2:
+        return np.zeros(0, dtype=np.int64)
+    ch = np.flatnonzero(c[1:] != c[:-1]) + 1
+    ch = ch[c[ch] != g[ch]]
+    if ch.size == 0:
+        return ch.astype(np.int64)
+    gch = np.flatnonzero(g[1:] != g[:-1]) + 1
+    k = np.searchsorted(gch, ch, side="right") - 1
+    since = np.where(k >= 0, t[ch] - t[gch[np.maximum(k, 0)]], t[ch] - t[0])
+    return ch[since >= window_s - 1e-9].astype(np.int64)
+
+
+def score(cmd: np.ndarray, frame_labels: np.ndarray, t_s: np.ndarray) -> dict[str, Any]:
+    """The paper's metrics plus the field's on the labelled frames: accuracy, correct
+    events (850 ms), per-event latency, spurious changes per minute (all, and during
+    sustained intent), confusion of commands against labels."""
+    keep = frame_labels != lb.UNLABELLED
+    c = np.asarray(cmd)[keep].astype(np.int8)
+    g = np.asarray(frame_labels)[keep].astype(np.int8)
+    t = np.asarray(t_s)[keep]
+    if c.size < 2:
+        raise Refused("fewer than two labelled frames to score")
+    s = metrics.summary(c, g, t)
+    rep = metrics.correct_events(c, g, t)
+    s["events"] = [
+        {"t_s": r.event.t_s, "label": metrics.LABEL_NAMES[r.event.label],
+         "correct": r.correct, "latency_s": r.latency_s, "reason": r.reason}
+        for r in rep.results
+    ]
+    sus = sustained_spurious(c, g, t)
+    s["n_sustained_spurious"] = int(sus.size)
+    s["sustained_spurious_per_min"] = sus.size / (s["duration_s"] / 60.0)
+    s["n_unlabelled_frames"] = int((~keep).sum())
+    return s
+
+
+# --------------------------------------------------------------------- model packages
+
+
+@dataclass(frozen=True)
+class ModelPackage:
+    dir: Path
+    manifest: dict[str, Any]
+    score: Score
+
+    @property
+    def l_open(self) -> int:
+        return int(self.manifest.get("l_open", config.DEFAULTS["l_open"]))
+
+    @property
+    def l_close(self) -> int:
+        return int(self.manifest.get("l_close", config.DEFAULTS["l_close"]))
+
+    @property
+    def window(self) -> int:
+        return intent.window_frames(
+            self.manifest.get("median_window_s", config.DEFAULTS["median_window_s"]), FRAME_HZ)
+
+    @property
+    def emg_mode(self) -> int | None:
+        return (self.manifest.get("features") or {}).get("emg_mode")
+
+
+def load_package(path: str | Path) -> ModelPackage:
+    """A model package (``manifest.json`` + ``model.py``) for offline use: the generated
+    ``score`` is m2cgen's source, the same function the device runs compiled. ``path``
+    may be the package folder or a training output folder holding ``package/``."""
+    d = Path(path)
+    if (d / "package" / "manifest.json").is_file():
+        d = d / "package"
+    mf = d / "manifest.json"
+    src = d / "model.py"
+    if not mf.is_file() or not src.is_file():
+        raise FileNotFoundError(f"{path}: no model package (manifest.json and model.py)")
+    try:
+        manifest = json.loads(mf.read_text())
+    except ValueError as e:
+        raise Refused(f"{mf}: unreadable manifest: {e}") from None
+    name = f"_orthosis_model_{abs(hash(str(src.resolve())))}"
+    spec = importlib.util.spec_from_file_location(name, src)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    old = sys.getrecursionlimit()
+    sys.setrecursionlimit(max(old, 10_000))
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        sys.setrecursionlimit(old)
+    return ModelPackage(dir=d, manifest=manifest, score=module.score)
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """One model over one session: per-frame trace and the metrics."""
+
+    session: Session
+    frames: SessionFrames
+    run: OfflineRun
+    l_open: int
+    l_close: int
+    metrics: dict[str, Any]
+    model_id: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "session": self.session.name,
+            "source": self.session.rec.source,
+            "subject": self.session.subject,
+            "labelling": self.frames.scheme,
+            "with_device": self.frames.scheme == lb.TABLE1,
+            "model_id": self.model_id,
+            "l_open": self.l_open / intent.Q,
+            "l_close": self.l_close / intent.Q,
+            "n_frames": len(self.frames),
+            "metrics": self.metrics,
+        }
+
+
+def evaluate(pkg: ModelPackage, session: Session, *, l_open: int | None = None,
+             l_close: int | None = None, scheme: str = "auto") -> Evaluation:
+    """Run a model package over a session on the firmware's intent code and score it.
+    ``l_open`` / ``l_close`` (permille) override the package's thresholds."""
+    if pkg.emg_mode is not None and pkg.emg_mode != session.rec.emg_mode:
+        raise Refused(f"model expects EMG mode {pkg.emg_mode:#04x}, session "
+                      f"{session.name} is mode {session.rec.emg_mode:#04x}")
+    fr = session_frames(session, scheme)
+    if len(fr) < 2:
+        raise Refused(f"session {session.name} is too short to make feature frames")
+    lo = pkg.l_open if l_open is None else int(l_open)
+    lc = pkg.l_close if l_close is None else int(l_close)
+    run = run_intent(pkg.score, int(pkg.manifest["open_index"]), fr.X, lo, lc, pkg.window)
+    m = score(run.command, fr.labels, fr.t_s)
+    return Evaluation(session=session, frames=fr, run=run, l_open=lo, l_close=lc, metrics=m,
+                      model_id=str(pkg.manifest.get("model_id", "?")))

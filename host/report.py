@@ -1,0 +1,275 @@
+"""Figures and tables like the paper's results (Section V), and the training report.
+
+* :func:`trace_figure`: the paper's result figure. Top: ground truth (solid red), the
+  command (dotted blue) and the filtered p_open before thresholding (solid orange), with
+  the two thresholds; bottom: the 8 EMG channels with the ground-truth events marked
+  (green: to open, grey: to close; a tick on top for each event judged correct, a cross
+  for each missed one).
+* :func:`table2`: a table shaped like the paper's Table II (per subject, % accuracy and
+  correct events without and with the device).
+* :func:`grid_figure`, :func:`training_markdown`: how the cross-validated score moved over
+  the threshold grid and what was chosen.
+
+Matplotlib runs on the Agg backend (files only, no display).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from host import labels as lb  # noqa: E402
+
+Q = 1000
+MAX_POINTS = 20_000  # per EMG channel before the plot shows min/max per bucket
+
+
+def _envelope(t: np.ndarray, y: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    k = int(np.ceil(len(t) / n))
+    m = len(t) // k * k
+    tt = t[:m].reshape(-1, k)[:, 0]
+    yy = y[:m].reshape(-1, k)
+    return tt, yy.min(axis=1), yy.max(axis=1)
+
+
+def trace_figure(path: Path, *, t_s: np.ndarray, labels: np.ndarray, command: np.ndarray,
+                 p_open2: np.ndarray, emg_t: np.ndarray, emg: np.ndarray,
+                 events: Sequence[dict[str, Any]] = (), l_open: int | None = None,
+                 l_close: int | None = None, title: str = "") -> Path:
+    """Write the two-panel result figure as PNG (module docstring). ``labels`` may hold
+    -1 (unlabelled): those frames leave a gap in the ground-truth line."""
+    gt = np.where(np.asarray(labels) == lb.UNLABELLED, np.nan, labels).astype(float)
+    fig, (top, bot) = plt.subplots(2, 1, figsize=(12, 6.5), sharex=True,
+                                   gridspec_kw={"height_ratios": [1, 1.3]})
+    top.plot(t_s, gt, "-", color="tab:red", lw=1.8, label="ground truth")
+    top.plot(t_s, np.asarray(command, dtype=float), ":", color="tab:blue", lw=1.8,
+             label="command")
+    top.plot(t_s, np.asarray(p_open2) / (2 * Q), "-", color="tab:orange", lw=1.0,
+             label="filtered p_open")
+    if l_open is not None:
+        top.axhline(l_open / Q, color="tab:orange", ls="--", lw=0.6)
+    if l_close is not None:
+        top.axhline(1 - l_close / Q, color="tab:gray", ls="--", lw=0.6)
+    for ev in events:
+        ok = bool(ev.get("correct"))
+        top.plot(ev["t_s"], 1.08, "v" if ok else "x", color="tab:green" if ok else "black",
+                 ms=5)
+    top.set_ylim(-0.08, 1.15)
+    top.set_yticks([0, 0.5, 1])
+    top.set_ylabel("1 = open")
+    top.legend(loc="upper right", fontsize=8, ncol=3)
+    if title:
+        top.set_title(title, fontsize=10)
+
+    e = np.asarray(emg, dtype=float)
+    span = float(np.percentile(np.abs(e), 99.5)) * 2 if e.size else 1.0
+    span = span or 1.0
+    for c in range(e.shape[1] if e.ndim == 2 else 0):
+        off = (e.shape[1] - 1 - c) * span
+        if len(emg_t) > MAX_POINTS:
+            tt, lo, hi = _envelope(np.asarray(emg_t), e[:, c], MAX_POINTS)
+            bot.fill_between(tt, lo + off, hi + off, lw=0, color=f"C{c}")
+        else:
+            bot.plot(emg_t, e[:, c] + off, lw=0.4, color=f"C{c}")
+    bot.set_yticks([(e.shape[1] - 1 - c) * span for c in range(e.shape[1])] if e.ndim == 2
+                   else [])
+    bot.set_yticklabels([f"ch{c + 1}" for c in range(e.shape[1])] if e.ndim == 2 else [])
+    for ev in events:
+        colour = "tab:green" if ev.get("label") == "open" else "tab:gray"
+        for ax in (top, bot):
+            ax.axvline(ev["t_s"], color=colour, lw=0.7, alpha=0.7)
+    bot.set_xlabel("time (s)")
+    bot.set_ylabel("EMG")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def grid_figure(path: Path, points: Sequence[dict[str, Any]], chosen: dict[str, Any],
+                title: str = "") -> Path:
+    """Heatmap of cross-validated correct events over (L_O, L_C); pairs with a spurious
+    change during sustained intent are hatched out; the chosen pair is circled."""
+    los = sorted({p["l_open"] for p in points})
+    lcs = sorted({p["l_close"] for p in points})
+    grid = np.full((len(los), len(lcs)), np.nan)
+    bad = np.zeros_like(grid, dtype=bool)
+    for p in points:
+        i, j = los.index(p["l_open"]), lcs.index(p["l_close"])
+        grid[i, j] = p["correct"]
+        bad[i, j] = p["sustained_spurious"] > 0
+    fig, ax = plt.subplots(figsize=(max(4, 0.45 * len(lcs) + 2), max(3, 0.4 * len(los) + 1.5)))
+    im = ax.imshow(grid, origin="lower", cmap="viridis", aspect="auto")
+    for i, j in zip(*np.nonzero(bad), strict=True):
+        ax.text(j, i, "x", ha="center", va="center", color="white", fontsize=8)
+    ax.plot(lcs.index(chosen["l_close"]), los.index(chosen["l_open"]), "o", mfc="none",
+            mec="red", ms=14, mew=2)
+    ax.set_xticks(range(len(lcs)), [f"{v:.2f}" for v in lcs], rotation=90, fontsize=7)
+    ax.set_yticks(range(len(los)), [f"{v:.2f}" for v in los], fontsize=7)
+    ax.set_xlabel("L_C")
+    ax.set_ylabel("L_O")
+    fig.colorbar(im, ax=ax, label="correct events (cross-validated)")
+    ax.set_title(title or "threshold grid (x: spurious change during sustained intent)",
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
+# ------------------------------------------------------------------------------ tables
+
+
+def _pct(x: float | None) -> str:
+    return "N/A" if x is None else f"{100 * x:.1f}%"
+
+
+def table2_rows(evaluations: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per subject, without and with the device: accuracy over all frames of that
+    subject's sessions in that condition, and correct / total events summed."""
+    acc: dict[tuple[str, bool], list[float]] = {}
+    for ev in evaluations:
+        m = ev["metrics"]
+        key = (str(ev.get("subject", "?")), bool(ev.get("with_device")))
+        a = acc.setdefault(key, [0.0, 0.0, 0.0, 0.0, 0.0])
+        a[0] += m["accuracy"] * m["n_frames"]
+        a[1] += m["n_frames"]
+        a[2] += m["n_correct"]
+        a[3] += m["n_events"]
+        a[4] += 1
+    rows = []
+    for subject in sorted({k[0] for k in acc}):
+        row: dict[str, Any] = {"subject": subject}
+        for dev, tag in ((False, "without"), (True, "with")):
+            a = acc.get((subject, dev))
+            row[f"{tag}_accuracy"] = a[0] / a[1] if a and a[1] else None
+            row[f"{tag}_correct"] = int(a[2]) if a else None
+            row[f"{tag}_events"] = int(a[3]) if a else None
+            row[f"{tag}_sessions"] = int(a[4]) if a else 0
+        rows.append(row)
+    return rows
+
+
+def _events(row: dict[str, Any], tag: str) -> str:
+    c, n = row[f"{tag}_correct"], row[f"{tag}_events"]
+    return "N/A" if c is None else f"{c}/{n}"
+
+
+def table2(evaluations: Sequence[dict[str, Any]]) -> str:
+    """Markdown table shaped like the paper's Table II."""
+    rows = table2_rows(evaluations)
+    out = [
+        "| Subject | Without device: % Accuracy | Correct Events "
+        "| With device: % Accuracy | Correct Events |",
+        "|---|---|---|---|---|",
+    ]
+    for r in rows:
+        out.append(f"| {r['subject']} | {_pct(r['without_accuracy'])} | {_events(r, 'without')} "
+                   f"| {_pct(r['with_accuracy'])} | {_events(r, 'with')} |")
+    return "\n".join(out) + "\n"
+
+
+def table2_csv(evaluations: Sequence[dict[str, Any]]) -> str:
+    rows = table2_rows(evaluations)
+    buf = io.StringIO()
+    if rows:
+        w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+    return buf.getvalue()
+
+
+def metrics_markdown(m: dict[str, Any]) -> str:
+    lat = m.get("median_latency_s")
+    conf = m["confusion"]
+    lines = [
+        f"- accuracy: {100 * m['accuracy']:.1f} % of {m['n_frames']} labelled frames"
+        + (f" ({m['n_unlabelled_frames']} unlabelled left out)"
+           if m.get("n_unlabelled_frames") else ""),
+        f"- correct events (850 ms): {m['n_correct']}/{m['n_events']}",
+        f"- median latency: {'n/a' if lat is None else f'{1000 * lat:.0f} ms'}",
+        f"- spurious command changes: {m['spurious_changes_per_min']:.2f}/min "
+        f"({m['n_spurious_changes']}); during sustained intent "
+        f"{m['sustained_spurious_per_min']:.2f}/min ({m['n_sustained_spurious']})",
+        "- confusion (frames; rows label, columns command):",
+        "",
+        "  | label \\ command | close | open |",
+        "  |---|---|---|",
+        f"  | close | {conf[0][0]} | {conf[0][1]} |",
+        f"  | open | {conf[1][0]} | {conf[1][1]} |",
+    ]
+    events = m.get("events") or []
+    if events:
+        lines += ["", "  | event t (s) | to | correct | latency (ms) | reason |",
+                  "  |---|---|---|---|---|"]
+        for e in events:
+            la = "" if e["latency_s"] is None else f"{1000 * e['latency_s']:.0f}"
+            lines.append(f"  | {e['t_s']:.2f} | {e['label']} | {'yes' if e['correct'] else 'no'}"
+                         f" | {la} | {e['reason']} |")
+    return "\n".join(lines) + "\n"
+
+
+def grid_markdown(points: Sequence[dict[str, Any]]) -> str:
+    """The grid as a table: rows L_O, columns L_C, cells ``correct/events`` with a ``*``
+    where a spurious change happened during sustained intent."""
+    los = sorted({p["l_open"] for p in points})
+    lcs = sorted({p["l_close"] for p in points})
+    cell = {(p["l_open"], p["l_close"]): p for p in points}
+    out = ["| L_O \\ L_C | " + " | ".join(f"{v:.2f}" for v in lcs) + " |",
+           "|---" * (len(lcs) + 1) + "|"]
+    for lo in los:
+        row = []
+        for lc in lcs:
+            p = cell.get((lo, lc))
+            row.append("" if p is None else
+                       f"{p['correct']}/{p['events']}{'*' if p['sustained_spurious'] else ''}")
+        out.append(f"| {lo:.2f} | " + " | ".join(row) + " |")
+    return "\n".join(out) + "\n"
+
+
+def training_markdown(rep: dict[str, Any]) -> str:
+    th = rep["thresholds"]
+    f = rep["forest"]
+    lines = [
+        f"# Training report: {rep['model_id']}",
+        "",
+        f"- sessions: {', '.join(s['name'] for s in rep['sessions'])}",
+        f"- labelling: {', '.join(sorted({s['labelling'] for s in rep['sessions']}))}",
+        f"- frames: {rep['frames']['labelled']} labelled ({rep['frames']['open']} open, "
+        f"{rep['frames']['close']} close), {rep['frames']['unlabelled']} unlabelled",
+        f"- forest: {f['n_estimators']} trees, depth {f['max_depth']}, {f['n_nodes']} nodes "
+        f"(profile {rep['profile']} limits {rep['limits']}), seed {rep['seed']}",
+        f"- cross-validation: {rep['cv']['cycles']} open/close cycles in {rep['cv']['folds']} "
+        "folds",
+        "",
+        "## Thresholds",
+        "",
+        f"- **L_O = {th['l_open']:.3f}** ({th['l_open_source']}), "
+        f"**L_C = {th['l_close']:.3f}** ({th['l_close_source']})",
+        f"- why: {th['reason']}",
+        f"- cross-validated at the chosen pair: {th['chosen']['correct']}/"
+        f"{th['chosen']['events']} correct events, {th['chosen']['sustained_spurious']} "
+        f"spurious changes during sustained intent, mean latency "
+        + ("n/a" if th["chosen"]["mean_latency_s"] is None
+           else f"{1000 * th['chosen']['mean_latency_s']:.0f} ms")
+        + f", accuracy {100 * th['chosen']['accuracy']:.1f} %",
+        "",
+        "Score over the grid (correct/events; `*` = a spurious change during sustained "
+        "intent):",
+        "",
+        grid_markdown(th["grid"]),
+    ]
+    if rep.get("cv_metrics"):
+        lines += ["## Cross-validated trace at the chosen thresholds", "",
+                  metrics_markdown(rep["cv_metrics"]), "![cv](cv.png)", "", "![grid](grid.png)"]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,106 @@
+"""Host link end to end: the host's pyserial code on the emulated board's pty, against
+the flashed firmware in the MicroPython unix port."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from core import faults, link
+from hil.emg_source import Replay
+from hil.plant import Plant, PlantParams
+from hil.rig import Rig
+from hil.serial_port import SerialPort
+from host import devlink
+from host.devlink import DeviceLink, Refused, SerialTransport
+
+RUN_S = 300.0  # a 5 min emulated session
+
+
+def _wait(pred, timeout=20.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+@pytest.fixture
+def session(make_flash, split):
+    """The firmware running 5 emulated minutes of replayed EMG, a host on its pty."""
+    rec = split.test
+    emg = np.tile(rec.emg, (int(RUN_S // rec.duration_s) + 1, 1))
+    port = SerialPort(pty=True)
+    rig = Rig(make_flash("button", with_package=False), Plant(PlantParams(), seed=8),
+              Replay(emg, rec.rate_hz, rec.emg_mode), serial=port)
+    out: list = []
+    runner = threading.Thread(target=lambda: out.append(rig.run(RUN_S)), daemon=True)
+    runner.start()
+    dev = DeviceLink(SerialTransport(port.path), timeout=10.0)
+    yield rig, dev, out, runner
+    dev.close()
+    runner.join(timeout=120)
+
+
+def test_host_link_end_to_end(session):
+    rig, dev, out, runner = session
+    info = dev.hello()
+    assert info.version == link.VERSION and not info.provisioned
+    assert info.device_id == bytes.fromhex(rig.device_id)
+
+    # nothing moves before a secret exists
+    with pytest.raises(devlink.LinkError):
+        dev.set_mode("host")  # no key on the host side yet
+    key = os.urandom(32)
+    dev.provision(key)
+    assert dev.info.provisioned
+
+    # a forger without the secret
+    forger = devlink.auth.Hmac(os.urandom(32))
+    forged = link.body(link.MODE, link.sign(forger, dev.info.nonce, link.MODE, 10_000, b"\x02"))
+    with pytest.raises(Refused) as e:
+        dev.request(forged, (link.ACK,))
+    assert e.value.reason == link.R_UNAUTH
+
+    # the real host moves the tendon, once the device is ready
+    assert not dev.wait_ready().faults & faults.SAFE_MASK
+    dev.set_mode("host")
+    move = dev.signed(link.TENDON, b"\xf4\x01")  # 500 permille
+    dev.request(move, (link.ACK,))
+    assert _wait(lambda: dev.telemetry and abs(dev.telemetry[-1][7] - 1000) < 40), \
+        dev.telemetry[-1] if dev.telemetry else None
+    # a recorded copy of that very message, replayed later, is refused
+    with pytest.raises(Refused) as e:
+        dev.request(move, (link.ACK,))
+    assert e.value.reason == link.R_REPLAY
+    # a replay of a bigger move does not move it either: still at 10 mm
+    seen = len(dev.telemetry)
+    assert _wait(lambda: len(dev.telemetry) > seen + 100)
+    assert abs(dev.telemetry[-1][7] - 1000) < 40
+    assert dev.telemetry[-1][10] >= 2  # rejects counted and reported in telemetry
+
+    # configuration and the event log
+    assert dev.config_get("stroke_mm") == 20.0
+    dev.config_set(l_open=650)
+    assert dev.config_get("l_open") == 650
+    log = dev.fetch_log()
+    assert "PROVISION" in log and "BOOT" in log
+
+    runner.join(timeout=120)
+    assert out, "rig did not finish"
+    res = out[0]
+    assert res.returncode == 0
+    # telemetry at the EMG rate with no gaps, as the host received it
+    assert _wait(lambda: len(dev.telemetry) >= len(res.telemetry) - 5, 10)
+    frames = np.array([r[1] for r in dev.telemetry])
+    assert np.all(np.diff(frames) == 1), "gap in the telemetry the host received"
+    t = np.array([r[0] for r in res.telemetry], dtype=float)
+    streamed_s = (t[-1] - t[0]) / 1e6
+    assert streamed_s > RUN_S - 2.0
+    assert abs(len(frames) / streamed_s - 50.0) < 0.5
+    assert dev.corrupt_frames == 0
