@@ -25,6 +25,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m hil.bench --profile $(PROFILE) --build $(BUILD)/bench
+	$(PY) -m hil.bench_link --build $(BUILD)/bench
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

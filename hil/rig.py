@@ -71,7 +71,7 @@ class RunResult:
 
 
 TEL_FIELDS = ["t_us", "frame", "p_open", "p_open2", "command", "mode", "faults", "x", "force",
-              "duty", "rejects", "corrupt"]
+              "duty", "rejects", "corrupt", "sent_us"]  # sent_us: when it left the device
 TRACE_FIELDS = ["t_us", "x_mm", "hand_mm", "tension_n", "duty", "led"]
 
 
@@ -233,7 +233,7 @@ class Tap:
             payload = bytes(d.body[2:n])
             if typ == link.TELEMETRY:
                 rec = telemetry.unpack(payload)
-                self.telemetry.append((now - ((now - rec[0]) & MASK),) + rec[1:])
+                self.telemetry.append((now - ((now - rec[0]) & MASK),) + rec[1:] + (now,))
             else:
                 self.messages.append((now, typ, payload))
 

@@ -34,10 +34,9 @@ import numpy as np
 
 from host import evaluate as ev
 from host import labels as lb
-from host import report as rp
 from host import session as se
-from host import thresholds as th
 from host.datasets import RecordingError
+from host.evaluate import Refused
 from host.firmware import use_firmware
 
 use_firmware()
@@ -53,8 +52,23 @@ EXIT_OUTPUT = 5
 EXIT_CODES = __doc__.split("Exit codes (stable, for scripts):")[1].split("On any")[0]
 
 
+DEFAULT_FOLDS = 6  # host.thresholds.DEFAULT_FOLDS (kept here: sklearn loads lazily)
+
+
 class OutputError(Exception):
     pass
+
+
+def _th() -> Any:
+    """host.thresholds, imported on first use (it loads scikit-learn, ~1 s)."""
+    from host import thresholds
+    return thresholds
+
+
+def _rp() -> Any:
+    """host.report, imported on first use (it loads matplotlib)."""
+    from host import report
+    return report
 
 
 def _say(msg: str) -> None:
@@ -98,7 +112,7 @@ def _permille(x: float | None, name: str) -> int | None:
     if x is None:
         return None
     if not 0.0 <= x <= 1.0:
-        raise th.Refused(f"{name} must be a fraction in 0..1 (e.g. 0.65), got {x}")
+        raise Refused(f"{name} must be a fraction in 0..1 (e.g. 0.65), got {x}")
     return int(round(x * intent.Q))
 
 
@@ -198,21 +212,22 @@ def cmd_import(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------------------------- train
 
 
-def _limits(args: argparse.Namespace) -> th.Limits:
+def _limits(args: argparse.Namespace) -> Any:
+    th = _th()
     prof = th.Limits.for_profile(args.profile)
     want = th.Limits(args.trees or prof.trees, args.depth or prof.depth, args.nodes or prof.nodes)
     if not want.within(prof):
-        raise th.Refused(f"forest {want.as_dict()} exceeds the {args.profile} profile's "
+        raise Refused(f"forest {want.as_dict()} exceeds the {args.profile} profile's "
                          f"limits {prof.as_dict()}: it would not fit the device")
     if min(want.trees, want.depth, want.nodes) < 1:
-        raise th.Refused(f"forest limits must be positive, got {want.as_dict()}")
+        raise Refused(f"forest limits must be positive, got {want.as_dict()}")
     return want
 
 
 def _frames(sessions: Sequence[se.Session], scheme: str) -> list[ev.SessionFrames]:
     modes = {s.rec.emg_mode for s in sessions}
     if len(modes) != 1:
-        raise th.Refused(f"cannot train on a mix of EMG modes {sorted(modes)}")
+        raise Refused(f"cannot train on a mix of EMG modes {sorted(modes)}")
     return [ev.session_frames(s, scheme) for s in sessions]
 
 
@@ -229,7 +244,7 @@ def manifest_extra(emg_mode: int, l_open: int, l_close: int,
     }
 
 
-def _model_id(sessions: Sequence[se.Session], tr: th.Trained) -> str:
+def _model_id(sessions: Sequence[se.Session], tr: Any) -> str:
     h = hashlib.sha256()
     for s in tr.streams:
         h.update(s.X.tobytes())
@@ -240,8 +255,9 @@ def _model_id(sessions: Sequence[se.Session], tr: th.Trained) -> str:
             f"s{tr.seed}-{h.hexdigest()[:8]}")
 
 
-def training_report(sessions: Sequence[se.Session], tr: th.Trained, profile: str,
+def training_report(sessions: Sequence[se.Session], tr: Any, profile: str,
                     model_id: str, forest: dict[str, int], seconds: float) -> dict[str, Any]:
+    th = _th()
     labs = np.concatenate([s.labels for s in tr.streams])
     point = tr.choice.point
     return {
@@ -271,8 +287,9 @@ def training_report(sessions: Sequence[se.Session], tr: th.Trained, profile: str
 
 
 def run_train(sessions: Sequence[se.Session], args: argparse.Namespace
-              ) -> tuple[th.Trained, dict[str, Any]]:
+              ) -> tuple[Any, dict[str, Any]]:
     """Everything `train` computes, nothing written (the benchmark times this)."""
+    th = _th()
     t0 = time.perf_counter()
     limits = _limits(args)
     streams = _frames(sessions, args.labelling)
@@ -290,6 +307,7 @@ def run_train(sessions: Sequence[se.Session], args: argparse.Namespace
 def cmd_train(args: argparse.Namespace) -> int:
     sessions = _load_all(args.sessions, None, _progress(args))
     tr, rep = run_train(sessions, args)
+    rp = _rp()
     th_ = rep["thresholds"]
     _say(f"trained {rep['model_id']}: {rep['forest']['n_estimators']} trees, depth "
          f"{rep['forest']['max_depth']}, {rep['forest']['n_nodes']} nodes on "
@@ -405,6 +423,7 @@ def _read_evaluation(d: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
 
 def cmd_report(args: argparse.Namespace) -> int:
     from tqdm import tqdm
+    rp = _rp()
     dirs = _find_evaluations(args.evaluations)
     loaded = [_read_evaluation(d) for d in dirs]
     names = _unique([j.get("name", d.name) for (j, _), d in zip(loaded, dirs, strict=True)])
@@ -508,8 +527,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--depth", type=int, help="smaller depth than the profile allows")
     p.add_argument("--nodes", type=int, help="fewer nodes than the profile allows")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--folds", type=int, default=th.DEFAULT_FOLDS,
-                   help=f"cross-validation folds over cycles (default {th.DEFAULT_FOLDS}; "
+    p.add_argument("--folds", type=int, default=DEFAULT_FOLDS,
+                   help=f"cross-validation folds over cycles (default {DEFAULT_FOLDS}; "
                         "capped at the number of cycles = leave-one-cycle-out)")
     _threshold_args(p, "overrides the cross-validated choice")
     _labelling_arg(p)
@@ -576,7 +595,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except FileNotFoundError as e:
         _err(str(e))
         return EXIT_INPUT
-    except th.Refused as e:
+    except Refused as e:
         _err(f"refused: {e}")
         return EXIT_REFUSED
     except (OutputError, FileExistsError, PermissionError) as e:

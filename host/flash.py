@@ -1,19 +1,40 @@
 """Build the firmware image and install it, with a model package, into a board's flash.
 
 The image is what the device runs: every firmware module compiled by mpy-cross (the
-device never compiles source, which would not fit its heap), the chosen board module as
-`board.mpy`, and `main.py` as source (MicroPython boots it by name). The emulated board's
-flash is a folder; the same tree goes to a real board with mpremote (codegen issue).
+device never compiles source, which would not fit its heap; viper modules as native code
+for the board's CPU), the chosen board module as `board.mpy`, and `main.py` as source
+(MicroPython boots it by name). The emulated board's flash is a folder; a real board gets
+the same tree over mpremote.
+
+The model package is replaced atomically, the same way on both (core/modelpkg.py): its
+files are written to `package.new/` beside the current `package/`, read back against the
+manifest, and only then swapped in by `modelpkg.commit` (the firmware's own code: run by
+CPython on the emulated flash, by the device itself over mpremote). A copy cut half way
+leaves the previous package current.
+
+    python -m host.flash [--profile esp32s3] [--flash build/flash] [--package DIR]
+    python -m host.flash --port /dev/ttyACM0        # a real board, over mpremote
+    python -m host.flash run [--flash build/flash] [--seconds 20]   # boot it in the rig
 """
 
 from __future__ import annotations
 
+import argparse
+import hashlib
 import json
-import platform
 import shutil
+import subprocess
+import sys
+import tempfile
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from codegen.mpy import compile_mpy
+from codegen.measure import unix_march
+from codegen.mpy import compile_mpy, find_tool
+from host.firmware import use_firmware
+
+use_firmware()
+from core import modelpkg  # noqa: E402
 
 FIRMWARE = Path(__file__).resolve().parent.parent / "firmware"
 BOARDS = ("esp32s3", "emu")
@@ -25,9 +46,7 @@ def native_arch(board: str) -> str:
     emulator (the unix port runs natively)."""
     if board == "esp32s3":
         return "xtensawin"
-    machine = platform.machine()
-    return {"x86_64": "x64", "AMD64": "x64", "aarch64": "aarch64", "i686": "x86"}.get(
-        machine, "x64")
+    return unix_march() or ""  # read from the unix port itself; "": it has no native emitter
 
 
 def build_image(board: str, out: Path, march: str | None = None) -> Path:
@@ -41,10 +60,12 @@ def build_image(board: str, out: Path, march: str | None = None) -> Path:
     out.mkdir(parents=True)
     for pkg in ("core", "drivers"):
         for src in sorted((FIRMWARE / pkg).glob("*.py")):
-            compile_mpy(src, out / pkg / (src.stem + ".mpy"), march=march)
-    compile_mpy(FIRMWARE / "boards" / f"{board}.py", out / "board.mpy", march=march)
+            if not march and _is_native(src):
+                continue  # e.g. core/forest_viper: core/forest falls back to bytecode
+            compile_mpy(src, out / pkg / (src.stem + ".mpy"), march=march or None)
+    compile_mpy(FIRMWARE / "boards" / f"{board}.py", out / "board.mpy", march=march or None)
     if board == "emu":  # the unix port has no radio: the emulator's bluetooth module
-        compile_mpy(EMU_BLUETOOTH, out / "bluetooth.mpy", march=march)
+        compile_mpy(EMU_BLUETOOTH, out / "bluetooth.mpy", march=march or None)
     shutil.copy2(FIRMWARE / "main.py", out / "main.py")
     return out
 
@@ -62,11 +83,7 @@ def install_emulated(
         else:
             shutil.copy2(item, dst)
     if package is not None:
-        dst = flash / "package"
-        shutil.rmtree(dst, ignore_errors=True)
-        dst.mkdir()
-        for name in ("manifest.json", "model.mpy"):
-            shutil.copy2(package / name, dst / name)
+        install_package_emulated(flash, package)
     if config is not None:
         (flash / "config.json").write_text(json.dumps(config, indent=1, sort_keys=True))
     return flash
@@ -74,3 +91,209 @@ def install_emulated(
 
 def flash_bytes(flash: Path) -> int:
     return sum(p.stat().st_size for p in flash.rglob("*") if p.is_file())
+
+
+def _is_native(src: Path) -> bool:
+    text = src.read_text()
+    return "@micropython.viper" in text or "@micropython.native" in text
+
+
+class FlashError(RuntimeError):
+    """An install that did not complete; the board keeps its previous package."""
+
+
+def package_files(package: Path) -> list[str]:
+    """What a package puts on the device: the files its manifest lists, then the manifest."""
+    try:
+        manifest = json.loads((Path(package) / "manifest.json").read_text())
+        files = list(manifest["files"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise FlashError(f"{package}: not a model package ({e})") from e
+    if manifest.get("format") != modelpkg.FORMAT:
+        raise FlashError(f"{package}: package format {manifest.get('format')!r}, this "
+                         f"firmware reads {modelpkg.FORMAT}")
+    return [*files, "manifest.json"]
+
+
+def install_package_emulated(flash: Path, package: Path,
+                             copy: Callable[[Path, Path], object] = shutil.copyfile) -> dict:
+    """Stage `package` in flash/package.new, verify it there, make it current. Returns the
+    manifest. `copy` is the file copy (a test cuts it half way to play a power loss)."""
+    root = str(flash)
+    modelpkg.recover(root)
+    staging = Path(flash) / modelpkg.STAGING_DIR
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    for name in package_files(package):
+        copy(Path(package) / name, staging / name)
+    try:
+        return modelpkg.commit(root)  # reads every file back against the manifest
+    except modelpkg.ModelError as e:
+        raise FlashError(f"package not installed, the previous one stays: {e}") from e
+
+
+# --- a real board over mpremote --------------------------------------------------------
+
+Runner = Callable[[Sequence[str]], subprocess.CompletedProcess]
+
+STAGE_SCRIPT = (
+    "import os\n"
+    "from core import modelpkg\n"
+    "modelpkg.recover('/')\n"
+    "modelpkg._rmtree('/' + modelpkg.STAGING_DIR)\n"
+    "os.mkdir('/' + modelpkg.STAGING_DIR)\n"
+)
+COMMIT_SCRIPT = (
+    "from core import modelpkg\n"
+    "m = modelpkg.commit('/')\n"
+    "print('COMMITTED', m['model_id'])\n"
+)
+
+
+def _mpremote_runner(port: str) -> Runner:
+    tool = str(find_tool("mpremote"))
+
+    def run(args: Sequence[str]) -> subprocess.CompletedProcess:
+        return subprocess.run([tool, "connect", port, *args], capture_output=True, text=True,
+                              timeout=300, check=False)
+    return run
+
+
+def _ok(res: subprocess.CompletedProcess, what: str) -> str:
+    if res.returncode != 0:
+        raise FlashError(f"mpremote {what} failed ({res.returncode}): "
+                         f"{(res.stderr or res.stdout).strip()[-800:]}")
+    return res.stdout
+
+
+def install_device(image: Path, port: str, package: Path | None = None,
+                   config: dict | None = None, run: Runner | None = None) -> None:
+    """Install an image and a package on a real board with mpremote, the package atomically:
+    copied to :package.new/, every file's sha256 read back from the device's flash and
+    compared with the host's, then committed by the device's own modelpkg.commit (which
+    checks the manifest again) and the board reset."""
+    run = run or _mpremote_runner(port)
+    image = Path(image)
+    dirs = [str(p) for p in sorted(image.iterdir()) if p.is_dir()]
+    files = [str(p) for p in sorted(image.iterdir()) if p.is_file()]
+    if dirs:
+        _ok(run(["fs", "cp", "-r", *dirs, ":"]), "copy of the image folders")
+    if files:
+        _ok(run(["fs", "cp", *files, ":"]), "copy of the image files")
+    if config is not None:
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "config.json"
+            path.write_text(json.dumps(config, indent=1, sort_keys=True))
+            _ok(run(["fs", "cp", str(path), ":config.json"]), "copy of config.json")
+    if package is not None:
+        names = package_files(package)
+        _ok(run(["exec", STAGE_SCRIPT]), "staging")
+        staging = f":{modelpkg.STAGING_DIR}/"
+        _ok(run(["fs", "cp", "-f", *[str(Path(package) / n) for n in names], staging]),
+            "copy of the package")
+        for name in names:
+            want = hashlib.sha256((Path(package) / name).read_bytes()).hexdigest()
+            out = _ok(run(["fs", "--no-verbose", "sha256sum", staging + name]),
+                      f"read-back of {name}")
+            got = out.strip().splitlines()[-1].strip() if out.strip() else ""
+            if got != want:
+                raise FlashError(f"{name} reads back as {got or 'nothing'} on the board, not "
+                                 f"{want}: package not committed, the previous one stays")
+        out = _ok(run(["exec", COMMIT_SCRIPT]), "commit")
+        if "COMMITTED" not in out:
+            raise FlashError(f"the board did not commit the package: {out.strip()[-800:]}")
+    _ok(run(["reset"]), "reset")
+
+
+# --- make flash / make run ----------------------------------------------------------------
+
+def _default_package(build: Path, profile: str, session: str) -> Path:
+    """The last package `make demo` trained (build/demo/package), else one trained the same
+    way for `profile` into build/flash-package."""
+    demo_pkg = build / "demo" / "package"
+    if (demo_pkg / "manifest.json").exists():
+        made_for = json.loads((demo_pkg / "manifest.json").read_text()).get("profile")
+        if made_for == profile:
+            return demo_pkg
+        print(f"flash: {demo_pkg} was built for {made_for!r}, not {profile!r}: training one")
+    from codegen.export import export_forest
+    from hil import demo
+    from host import train
+
+    out = build / "flash-package"
+    split = demo.split_session(demo.DATA / session)
+    model = train.train_forest(split.train, n_estimators=10, max_depth=8, seed=0)
+    export_forest(model, out, model_id=f"{session}-rf10d8s0", extra_manifest=demo.manifest_extra(),
+                  profile=profile, train_data=(split.train.X, split.train.y),
+                  verify_X=train.frames(split.test).X)
+    return out
+
+
+def _print_package(pkg: Path) -> None:
+    m = json.loads((pkg / "manifest.json").read_text())
+    b = m.get("budget") or {}
+    print(f"package {pkg}: {m['model_id']}, backend {m['backend']}, profile {m.get('profile')}, "
+          f"RAM {b.get('ram_bytes')}/{b.get('ram_budget')} B, flash "
+          f"{b.get('flash_bytes')}/{b.get('flash_budget')} B ({b.get('ram_note', '')})")
+
+
+def _flash(args: argparse.Namespace) -> int:
+    build = Path(args.build)
+    pkg = Path(args.package) if args.package else _default_package(build, args.profile,
+                                                                    args.session)
+    _print_package(pkg)
+    from hil import demo
+    from hil.plant import PlantParams
+
+    cfg = demo.device_config(PlantParams(), stroke_mm=20.0)
+    if args.port:
+        image = build_image("esp32s3", build / "image-esp32s3")
+        install_device(image, args.port, pkg, cfg)
+        print(f"installed {image} and {pkg} on {args.port}")
+        return 0
+    image = build_image("emu", build / "image-emu")
+    flash = install_emulated(image, Path(args.flash), pkg, cfg)
+    print(f"installed {image} and {pkg} into the emulated flash {flash} "
+          f"({flash_bytes(flash)} bytes); `make run` boots it")
+    return 0
+
+
+def _run(args: argparse.Namespace) -> int:
+    from hil import demo
+    from hil.emg_source import Replay
+    from hil.plant import Plant, PlantParams
+    from hil.rig import Rig
+
+    flash = Path(args.flash)
+    if not (flash / "main.py").exists():
+        raise SystemExit(f"{flash} holds no firmware: `make flash` first")
+    rec = demo.split_session(demo.DATA / args.session).test
+    replay = Replay(rec.emg, rec.rate_hz, rec.emg_mode)
+    rig = Rig(flash, Plant(PlantParams(), seed=0), replay, profile=args.profile)
+    res = rig.run(args.seconds)
+    for line in res.console:
+        print(line)
+    tel = res.telemetry
+    opens = int((tel["command"] == 1).sum()) if len(tel) else 0
+    print(f"run: {res.sim_s:.1f} s of device time in {res.wall_s:.1f} s, {len(tel)} frames, "
+          f"{opens} OPEN; heap peak {res.heap_peak} B")
+    return 0 if res.returncode in (0, None) else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ap = argparse.ArgumentParser(prog="python -m host.flash", description=__doc__.splitlines()[0])
+    ap.add_argument("--profile", default="esp32s3")
+    ap.add_argument("--session", default="12345-1", help="myo-readings session (train, run)")
+    ap.add_argument("--build", default="build")
+    ap.add_argument("--flash", default="build/flash", help="emulated flash folder")
+    if argv[:1] == ["run"]:
+        ap.add_argument("--seconds", type=float, default=20.0)
+        return _run(ap.parse_args(argv[1:]))
+    ap.add_argument("--package", help="package folder (default: the last trained one)")
+    ap.add_argument("--port", help="serial port of a real board (mpremote)")
+    return _flash(ap.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

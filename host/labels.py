@@ -56,25 +56,25 @@ DEVICE_CODES = {name: code for code, name in DEVICE_NAMES.items()}
 INSTRUCTION_NAMES = dict(ds.INTENT_NAMES)  # relax / open / close
 INSTRUCTION_CODES = {name: code for code, name in INSTRUCTION_NAMES.items()}
 
-O, C, U = metrics.OPEN, metrics.CLOSE, UNLABELLED
+_O, _C, _U = metrics.OPEN, metrics.CLOSE, UNLABELLED
 
 # (device state, instruction) -> label. Every combination is listed, none is implied.
 TABLE_I: dict[tuple[int, int], int] = {
-    (EXTENDED, ds.OPEN): O,
-    (EXTENDED, ds.RELAX): C,
-    (EXTENDED, ds.CLOSE): C,
-    (RETRACTING, ds.OPEN): O,
-    (RETRACTING, ds.RELAX): U,
-    (RETRACTING, ds.CLOSE): C,
-    (RETRACTED, ds.OPEN): O,
-    (RETRACTED, ds.RELAX): C,
-    (RETRACTED, ds.CLOSE): C,
-    (EXTENDING, ds.OPEN): O,
-    (EXTENDING, ds.RELAX): U,
-    (EXTENDING, ds.CLOSE): C,
+    (EXTENDED, ds.OPEN): _O,
+    (EXTENDED, ds.RELAX): _C,
+    (EXTENDED, ds.CLOSE): _C,
+    (RETRACTING, ds.OPEN): _O,
+    (RETRACTING, ds.RELAX): _U,
+    (RETRACTING, ds.CLOSE): _C,
+    (RETRACTED, ds.OPEN): _O,
+    (RETRACTED, ds.RELAX): _C,
+    (RETRACTED, ds.CLOSE): _C,
+    (EXTENDING, ds.OPEN): _O,
+    (EXTENDING, ds.RELAX): _U,
+    (EXTENDING, ds.CLOSE): _C,
 }
 
-PLAIN: dict[int, int] = {ds.OPEN: O, ds.RELAX: C, ds.CLOSE: C}
+PLAIN: dict[int, int] = {ds.OPEN: _O, ds.RELAX: _C, ds.CLOSE: _C}
 
 TABLE1 = "table1"
 PLAIN_SCHEME = "plain"

@@ -85,14 +85,15 @@ class Decoder:
             return -1
         if n == 0:
             return -1  # idle delimiters between frames
-        status, m = self._unstuff(n)
-        if status:
+        m = self._unstuff(n)
+        if m < 0:
             self.bad += 1
             return -1
         self.frames += 1
         return m
 
     def _unstuff(self, n):
+        """Body length of a good frame, or minus the reason it is not one."""
         raw = self._raw
         body = self.body
         r = 0
@@ -101,7 +102,7 @@ class Decoder:
             code = raw[r]
             end = r + code
             if code == 0 or end > n:
-                return BAD_COBS, 0
+                return -BAD_COBS
             r += 1
             while r < end:
                 body[w] = raw[r]
@@ -111,10 +112,10 @@ class Decoder:
                 body[w] = 0
                 w += 1
         if w < 3:
-            return EMPTY, 0
+            return -EMPTY
         m = w - 2
         if m > MAX_BODY:
-            return OVERSIZE, 0
+            return -OVERSIZE
         if crc16(body, m) != body[m] | (body[m + 1] << 8):
-            return BAD_CRC, 0
-        return OK, m
+            return -BAD_CRC
+        return m
