@@ -27,7 +27,7 @@ from __future__ import annotations
 import hashlib
 import json
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -65,7 +65,7 @@ RESERVED = frozenset({
     "training_data", "profile", "budget", "compact", "verified", "self_test",
 })
 
-__all__ = ["CodegenError", "Package", "export_forest", "check_forest"]
+__all__ = ["CodegenError", "Package", "export_forest", "check_forest", "host_score"]
 
 
 @dataclass(frozen=True)
@@ -319,6 +319,9 @@ def export_forest(model: RandomForestClassifier, out_dir: Path, *, model_id: str
     if backend not in ("auto", *BACKENDS):
         raise CodegenError(f"backend must be auto, m2cgen or compact, got {backend!r}")
     extra = dict(extra_manifest)
+    clash = sorted(RESERVED & set(extra))
+    if clash:
+        raise CodegenError(f"extra_manifest may not set reserved keys {clash}")
     control = device_spec(model, extra)
     budget.profile(profile)
     n = int(model.n_features_in_)
@@ -381,3 +384,15 @@ def export_forest(model: RandomForestClassifier, out_dir: Path, *, model_id: str
         raise CodegenError(f"the package needs {total} B of flash with its manifest, over the "
                            f"{chosen.flash_budget} B budget of {profile}")
     return pkg
+
+
+def host_score(pkg: Package, model: RandomForestClassifier) -> Callable[[list[int]], list[float]]:
+    """score() as the device computes it, for the host's offline evaluation: the compact
+    forest through the firmware's own core.forest under CPython (bit-identical to the
+    device); for m2cgen, scikit-learn's (its .mpy agrees within 1e-6, same decisions)."""
+    if pkg.backend == "compact":
+        from core import forest
+
+        f = forest.load(str(pkg.entry))
+        return lambda x: list(f.score(x))
+    return lambda x: model.predict_proba(np.asarray([x]))[0].tolist()

@@ -91,16 +91,14 @@ def synthetic_session(
 
 
 def synthetic_population(
-    n_participants: int = 4, n_donnings: int = 3, seed: int = 0,
-    reaction_median_s: float | None = None,
+    n_participants: int = 4, n_donnings: int = 3, seed: int = 0, **overrides: float
 ) -> dict[str, Session]:
-    """Healthy reference subjects, each donned `n_donnings` times (calibrated rotation sd)."""
+    """Healthy reference subjects, each donned `n_donnings` times (calibrated rotation sd);
+    `overrides` replace SubjectParams fields (the calibration switches effects off)."""
     rng = np.random.default_rng(seed)
     out: dict[str, Session] = {}
     for p in range(n_participants):
-        subj = S.healthy(p)
-        if reaction_median_s is not None:
-            subj = replace(subj, reaction_median_s=reaction_median_s)
+        subj = replace(S.healthy(p), **overrides)
         for d in range(n_donnings):
             rot = float(rng.normal(0.0, S.DONNING_ROTATION_SD)) if d else 0.0
             out[f"{subj.id}-{d + 1}"] = synthetic_session(subj, seed=100 * p + d, rotation=rot)
@@ -198,25 +196,59 @@ def clip_rate(emg: np.ndarray) -> float:
     return float(np.mean((e <= CLIP_LO) | (e >= CLIP_HI)))
 
 
-def onset_delays(emg: np.ndarray, intent: np.ndarray) -> np.ndarray:
-    """Seconds from each rest-to-gesture label change until the summed envelope first
-    crosses halfway between its rest level (last 0.5 s before) and its hold level."""
+def transition_delays(emg: np.ndarray, intent: np.ndarray, release: bool = False
+                      ) -> np.ndarray:
+    """Seconds from each rest-to-gesture label change (or gesture-to-rest, `release`)
+    until the summed firmware envelope first crosses halfway between the rest level and
+    the hold level."""
     frames, last = envelope_frames(emg)
     tot = frames.sum(axis=1)
     out = []
     for a, b, v in segments(intent):
-        if v == RELAX or a < 600 or b - a < 800:
+        if v == RELAX or a < 600 or b - a < 800 or (release and b + 400 > len(intent)):
             continue
-        pre = (last >= a - 100) & (last < a)
-        hold = (last >= a + 300) & (last < b - 50)
-        lo, hi = np.median(tot[pre]), np.median(tot[hold])
-        if hi <= lo:
+        rest = np.median(tot[(last >= a - 100) & (last < a)])
+        hold = np.median(tot[(last >= a + 300) & (last < b - 50)])
+        if hold <= rest:
             continue
-        after = np.flatnonzero((last >= a - 100) & (tot > (lo + hi) / 2))
-        after = after[last[after] >= a - 100]
-        if after.size:
-            out.append((last[after[0]] - a) / S.RAW_RATE_HZ)
+        half = (rest + hold) / 2
+        if release:
+            hit = np.flatnonzero((last >= b) & (tot < half))
+            t0 = b
+        else:
+            hit = np.flatnonzero((last >= a - 100) & (tot > half))
+            t0 = a
+        if hit.size:
+            out.append((last[hit[0]] - t0) / S.RAW_RATE_HZ)
     return np.asarray(out)
+
+
+def onset_delays(emg: np.ndarray, intent: np.ndarray) -> np.ndarray:
+    return transition_delays(emg, intent)
+
+
+PROFILE_T_S = np.arange(0.5, 4.76, 0.25)  # seconds after the onset label change
+
+
+def onset_profile(sessions: dict[str, Session]) -> np.ndarray:
+    """Median over holds of the summed envelope at PROFILE_T_S after each rest-to-gesture
+    label change, as (x - rest) / (late hold - rest); late hold = 3 s .. 4.75 s."""
+    prof = []
+    for sess in sessions.values():
+        for f in (OPEN_FILE, CLOSE_FILE):
+            emg, intent = sess[f]
+            frames, last = envelope_frames(emg)
+            tot = frames.sum(axis=1)
+            for a, b, v in segments(intent):
+                if v == RELAX or a < 600 or b - a < 990:
+                    continue
+                rest = np.median(tot[(last >= a - 500) & (last < a)])
+                late = np.median(tot[(last >= a + 600) & (last < a + 950)])
+                if late <= rest:
+                    continue
+                idx = np.searchsorted(last, a + np.round(PROFILE_T_S * S.RAW_RATE_HZ))
+                prof.append((tot[np.minimum(idx, len(tot) - 1)] - rest) / (late - rest))
+    return np.median(np.array(prof), axis=0)
 
 
 @dataclass(frozen=True)
@@ -235,6 +267,7 @@ class SessionStats:
     env_rest: np.ndarray  # quantiles of rest-file envelope values
     env_gesture: np.ndarray  # quantiles of steady-gesture envelope values
     onset_s: float  # median onset delay
+    release_s: float  # median release delay
 
     @property
     def ratio(self) -> float:
@@ -264,6 +297,7 @@ def session_stats(name: str, sess: Session) -> SessionStats:
 
     env_g = np.vstack([steady_frames(fo, lo_, o_runs), steady_frames(fc, lc, c_runs)])
     onsets = np.r_[onset_delays(o_emg, o_int), onset_delays(c_emg, c_int)]
+    releases = np.r_[transition_delays(o_emg, o_int, True), transition_delays(c_emg, c_int, True)]
     return SessionStats(
         name=name,
         rest_rms=channel_rms(rest_emg),
@@ -280,6 +314,7 @@ def session_stats(name: str, sess: Session) -> SessionStats:
         env_rest=np.quantile(fr, QUANTILES),
         env_gesture=np.quantile(env_g, QUANTILES),
         onset_s=float(np.median(onsets)) if onsets.size else float("nan"),
+        release_s=float(np.median(releases)) if releases.size else float("nan"),
     )
 
 
@@ -558,6 +593,95 @@ def _simulate_rest(jit_sd: float, jit_tau: float, n_sets: int = 12) -> tuple[flo
     return float(np.median(vs)), float(np.median(acs))
 
 
+def repetition_spread(sessions: dict[str, Session]) -> float:
+    """Median over gesture files of the log-sd of the per-hold active RMS per electrode
+    around the file's mean profile, each hold's common scale removed (electrodes well
+    above the floor in every hold only)."""
+    out = []
+    for sess in sessions.values():
+        floor = channel_rms(sess[REST_FILE][0])
+        for f in (OPEN_FILE, CLOSE_FILE):
+            emg, intent = sess[f]
+            r = np.array([channel_rms(emg[a:b]) for a, b in steady_runs(intent)])
+            act = np.sqrt(np.maximum(r**2 - floor**2, (0.1 * floor) ** 2))
+            ok = (act > 2 * floor).all(axis=0)
+            if ok.sum() < 2 or r.shape[0] < 2:
+                continue
+            lg = np.log(act[:, ok])
+            lg = lg - lg.mean(axis=0)
+            lg = lg - lg.mean(axis=1, keepdims=True)
+            dof = (lg.shape[0] - 1) * (lg.shape[1] - 1)
+            out.append(float(np.sqrt(np.sum(lg**2) / dof)))
+    return float(np.median(out))
+
+
+def onset_pattern_spread(sessions: dict[str, Session]) -> float:
+    """Median over holds of the sd across electrodes of log(RMS 0.4..1.2 s / RMS
+    3..4.75 s after the label change), electrodes at least 4x the floor."""
+    out = []
+    for sess in sessions.values():
+        floor = channel_rms(sess[REST_FILE][0])
+        for f in (OPEN_FILE, CLOSE_FILE):
+            emg, intent = sess[f]
+            for a, b, v in segments(intent):
+                if v == RELAX or b - a < 990:
+                    continue
+                early = channel_rms(emg[a + 80 : a + 240])
+                late = channel_rms(emg[a + 600 : a + 950])
+                ok = late > 4 * floor
+                if ok.sum() >= 3:
+                    out.append(float(np.std(np.log(early[ok] / late[ok]))))
+    return float(np.median(out))
+
+
+def fit_dynamics(sessions: dict[str, Session], real: Sequence[SessionStats] | None = None
+                 ) -> dict[str, float | tuple[float, ...]]:
+    """Healthy reaction and release delays, onset overshoot and the gain correction, by
+    comparing the real sessions with generated ones that lack the effect."""
+    real = list(real) if real is not None else all_stats(sessions)
+    out: dict[str, float | tuple[float, ...]] = {}
+    # delays: real median minus the generator's with no reaction delay / release extra
+    base = all_stats(synthetic_population(reaction_median_s=1e-6, release_extra_s=0.0))
+    on = float(np.median([s.onset_s for s in real]) - np.median([s.onset_s for s in base]))
+    rel = float(np.median([s.release_s for s in real]) - np.median([s.release_s for s in base]))
+    out["HEALTHY_REACTION_MEDIAN_S"] = on
+    out["RELEASE_EXTRA_S"] = rel - on
+    # overshoot: real onset profile over the generator's profile without overshoot
+    p_real = onset_profile(sessions)
+    p_gen = onset_profile(synthetic_population(overshoot=0.0))
+    ratio = p_real / np.maximum(p_gen, 1e-3)
+    t_on = float(np.median([s.onset_s for s in real]))
+    ok = PROFILE_T_S >= t_on + 0.15
+
+    def resid(p: np.ndarray) -> np.ndarray:
+        c, g, tau = p
+        return ratio[ok] - c * (1 + g * np.exp(-(PROFILE_T_S[ok] - t_on) / tau))
+
+    c, g, tau = least_squares(resid, np.array([1.0, 0.5, 1.0]),
+                              bounds=([0.5, 0.0, 0.05], [2.0, 3.0, 10.0])).x
+    out["OVERSHOOT"] = float(g)
+    out["OVERSHOOT_TAU_S"] = float(tau)
+    # the steady window (1 s .. 4.75 s after the label) still holds part of the overshoot:
+    # gains measured there are divided by its RMS factor to give hold levels
+    t = np.arange(1.0, 4.75, 0.005)
+    out["_gain_overshoot_factor"] = float(np.sqrt(np.mean((1 + g * np.exp(-(t - t_on) / tau))**2)))
+    # pattern variability between repetitions: real spread less the generator's own
+    # estimation noise without it
+    r_real = repetition_spread(sessions)
+    r_gen0 = repetition_spread(synthetic_population(repetition_log_sd=0.0))
+    out["REPETITION_LOG_SD"] = float(np.sqrt(max(r_real**2 - r_gen0**2, 0.0)))
+    # onset-burst pattern: spread^2 ~ s0^2 + (k sd)^2, k from a probe run at sd = 0.3
+    o_real = onset_pattern_spread(sessions)
+    o_0 = onset_pattern_spread(synthetic_population(onset_pattern_log_sd=0.0))
+    o_p = onset_pattern_spread(synthetic_population(onset_pattern_log_sd=0.3))
+    k_b = np.sqrt(max(o_p**2 - o_0**2, 1e-6)) / 0.3
+    out["ONSET_PATTERN_LOG_SD"] = float(np.sqrt(max(o_real**2 - o_0**2, 0.0)) / k_b)
+    out["_onset_spread_real_gen0"] = (o_real, o_0)
+    out["_onset_profile_real"] = tuple(float(v) for v in p_real)
+    out["_onset_profile_gen_no_overshoot"] = tuple(float(v) for v in p_gen)
+    return out
+
+
 # ------------------------------------------------------------------------------- main
 
 
@@ -609,6 +733,8 @@ def comparison_rows(real: Sequence[SessionStats], gen: Sequence[SessionStats]
          rng_((s.env_gesture[2] for s in gen), "{:.0f}")),
         ("onset delay s", rng_((s.onset_s for s in real), "{:.2f}"),
          rng_((s.onset_s for s in gen), "{:.2f}")),
+        ("release delay s", rng_((s.release_s for s in real), "{:.2f}"),
+         rng_((s.release_s for s in gen), "{:.2f}")),
     ]
     for field in ("raw_corr", "env_corr"):
         rows.append((f"{field} dist (between participants / gen-real)",
@@ -619,17 +745,19 @@ def comparison_rows(real: Sequence[SessionStats], gen: Sequence[SessionStats]
 
 def main() -> None:
     sessions = real_sessions()
-    fit = fit_population(sessions)
-    print("Population constants re-measured from", DATA)
-    print(f"{'constant':28s} {'measured':>34s} {'in hil/subjects.py':>34s}")
-    for k, v in fit.items():
-        cur = getattr(S, k, None)
-        print(f"{k:28s} {_fmt(v):>34s} {_fmt(cur) if cur is not None else '':>34s}")
     real = all_stats(sessions)
-    no_delay = all_stats(synthetic_population(reaction_median_s=1e-6))
-    lag = float(np.median([s.onset_s for s in real]) - np.median([s.onset_s for s in no_delay]))
-    print(f"{'HEALTHY_REACTION_MEDIAN_S':28s} {_fmt(lag):>34s} "
-          f"{_fmt(S.HEALTHY_REACTION_MEDIAN_S):>34s}")
+    fit = fit_population(sessions)
+    dyn = fit_dynamics(sessions, real)
+    k = float(dyn["_gain_overshoot_factor"])  # type: ignore[arg-type]
+    fit["OPEN_GAIN_MEDIAN"] = float(fit["OPEN_GAIN_MEDIAN"]) / k  # type: ignore[arg-type]
+    fit["CLOSE_GAIN_MEDIAN"] = float(fit["CLOSE_GAIN_MEDIAN"]) / k  # type: ignore[arg-type]
+    fit.update(dyn)
+    print("Population constants re-measured from", DATA)
+    print("(_names are diagnostics; gains are hold levels, i.e. divided by the overshoot factor)")
+    print(f"{'constant':28s} {'measured':>34s} {'in hil/subjects.py':>34s}")
+    for name, v in fit.items():
+        cur = getattr(S, name, None)
+        print(f"{name:28s} {_fmt(v):>34s} {_fmt(cur) if cur is not None else '':>34s}")
     gen = all_stats(synthetic_population())
     stroke = [session_stats(sid, synthetic_session(subj, seed=7))
               for sid, subj in S.subjects().items()]

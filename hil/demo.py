@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from codegen.export import export_forest
+from codegen.export import export_forest, host_score
 from hil.emg_source import Replay
 from hil.plant import Plant, PlantParams
 from hil.rig import Rig, RunResult
@@ -30,6 +30,7 @@ from host.datasets import (
     load_myo_readings_session,
     slice_time,
 )
+from host.evaluate import ground_truth, offline_commands  # noqa: F401 (also demo's API)
 from host.firmware import use_firmware
 from host.flash import build_image, install_emulated
 
@@ -77,19 +78,6 @@ def device_config(plant: PlantParams, stroke_mm: float) -> dict:
             "loadcell_counts_per_n": plant.counts_per_n}
 
 
-def ground_truth(rec: Recording, t0_us: int, t_us: np.ndarray) -> np.ndarray:
-    """Label (0 close / 1 open) in force at each device time, from the replay timeline."""
-    idx = np.clip(np.round((t_us - t0_us) / 1e6 * rec.rate_hz).astype(int), 0, len(rec) - 1)
-    return metrics.intent_to_label(rec.intent[idx])
-
-
-def offline_commands(score, open_index: int, X: np.ndarray, window: int,
-                     l_open: int, l_close: int) -> np.ndarray:
-    """The same frames through the firmware's own intent code, under CPython."""
-    it = intent.Intent(intent.Classifier(score, open_index), window, l_open, l_close)
-    return np.array([it.step(list(map(int, row))) for row in X], dtype=int)
-
-
 def run(session: str, profile: str, build: Path, trees: int, depth: int, seed: int) -> dict:
     folder = DATA / session
     split = split_session(folder)
@@ -97,7 +85,9 @@ def run(session: str, profile: str, build: Path, trees: int, depth: int, seed: i
     window = intent.window_frames(config.DEFAULTS["median_window_s"], 50)
     pkg = export_forest(model, build / "package",
                         model_id=f"{session}-rf{trees}d{depth}s{seed}",
-                        extra_manifest=manifest_extra())
+                        extra_manifest=manifest_extra(), profile=profile,
+                        train_data=(split.train.X, split.train.y),
+                        verify_X=train.frames(split.test).X)
     plant_params = PlantParams()
     image = build_image("emu", build / "image")
     flash = install_emulated(image, build / "flash", pkg.dir,
@@ -107,7 +97,7 @@ def run(session: str, profile: str, build: Path, trees: int, depth: int, seed: i
     rig = Rig(flash, Plant(plant_params, seed=seed), replay, profile=profile)
     rig.effort = _effort_from(split.test, replay)
     res = rig.run(BOOT_TO_STREAM_S + split.test.duration_s + 0.5)
-    return report(res, split, replay, model, pkg.manifest, window)
+    return report(res, split, replay, host_score(pkg, model), pkg.manifest, window)
 
 
 def _effort_from(rec: Recording, replay: Replay):
@@ -120,7 +110,7 @@ def _effort_from(rec: Recording, replay: Replay):
     return effort
 
 
-def report(res: RunResult, split: Split, replay: Replay, model, manifest: dict,
+def report(res: RunResult, split: Split, replay: Replay, score, manifest: dict,
            window: int) -> dict:
     tel = res.telemetry
     if res.returncode not in (0, None) or len(tel) == 0:
@@ -131,7 +121,7 @@ def report(res: RunResult, split: Split, replay: Replay, model, manifest: dict,
     summary = metrics.summary(cmd, gt, t / 1e6)
     test_frames = train.frames(split.test)
     offline = offline_commands(
-        lambda x: model.predict_proba(np.asarray([x]))[0].tolist(), manifest["open_index"],
+        score, manifest["open_index"],
         test_frames.X, window, manifest["l_open"], manifest["l_close"])
     n = min(len(offline), len(cmd))
     return {
@@ -148,7 +138,8 @@ def report(res: RunResult, split: Split, replay: Replay, model, manifest: dict,
         "heap_hw": res.heap_hw,
         "speed_x": round(res.speed, 1),
         "faults_logged": res.lines(" FAULT "),
-        "model_bytes": manifest["files"]["model.mpy"]["bytes"],
+        "model_bytes": sum(f["bytes"] for f in manifest["files"].values()),
+        "backend": manifest["backend"],
     }
 
 
@@ -164,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     out = run(args.session, args.profile, args.build, args.trees, args.depth, args.seed)
     s = out["summary"]
     print(f"model {out['session']}: {out['train_frames']} training frames, "
-          f"model.mpy {out['model_bytes']} bytes")
+          f"{out['backend']} backend, {out['model_bytes']} bytes of model files")
     print(f"replayed {out['test_s']} s into the firmware ({out['test_frames']} frames) "
           f"at {out['speed_x']}x real time")
     print(f"accuracy        {100 * out['accuracy']:.1f} %")

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hil.ble_host import EmulatedHostAdapter
 from hil.emg_source import Replay
 from hil.myo import EmulatedMyo
 from hil.plant import Plant
@@ -87,6 +88,7 @@ class Rig:
     effort: Callable[[int], tuple[float, float]] | None = None
     myo: EmulatedMyo | None = None
     serial: SerialPort | None = None
+    host_radio: EmulatedHostAdapter = field(default_factory=EmulatedHostAdapter)
     device_id: str = "e0e0e0e0e0e00001"
     max_speed: float | None = None  # cap on virtual / wall time, for interactive hosts
 
@@ -139,7 +141,8 @@ class Rig:
                 now = self.plant.t_us
                 for _ in range(n_req):
                     op, n = REQ.unpack(read(REQ.size))
-                    myo.request(now, op, read(n) if n else b"")
+                    peer = self.host_radio if op >= 11 else myo  # GATT server ops: the host
+                    peer.request(now, op, read(n) if n else b"")
                 (n_tx,) = U16.unpack(read(2))
                 tx = read(n_tx) if n_tx else b""
                 if tx:
@@ -153,7 +156,8 @@ class Rig:
                 self._advance(t_wake)
                 trace.append((t_wake, self.plant.x_mm, self.plant.hand_mm,
                               self.plant.tension_n, duty, led))
-                events = myo.events_until(t_wake)
+                events = sorted(myo.events_until(t_wake) + self.host_radio.events_until(t_wake),
+                                key=lambda e: e[0])
                 conv = self.plant.poll_conversion()
                 if conv is not None:
                     conversions.append((self._last_conversion_us(), t_wake, conv))

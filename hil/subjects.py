@@ -92,11 +92,12 @@ CARRIER_TAPS_SD = (0.023, 0.056)
 # correlation (arm size and fit make volume conduction differ between people).
 CARRIER_CORR_BY_DISTANCE = (1.0, 0.452, 0.163, 0.102, 0.116)
 CARRIER_CORR_LOG_SD = 0.36
-# Voluntary amplitude (RMS counts at the pattern's peak electrode, floor removed), log-
-# normal over the 12 sessions: wrist extension for open, fist for close.
-OPEN_GAIN_MEDIAN = 50.3
+# Voluntary hold amplitude (RMS counts at the pattern's peak electrode, floor removed),
+# log-normal over the 12 sessions: wrist extension for open, fist for close; the steady-
+# window values divided by the onset overshoot's RMS factor there (1.19), see OVERSHOOT.
+OPEN_GAIN_MEDIAN = 42.4
 OPEN_GAIN_LOG_SD = 0.48
-CLOSE_GAIN_MEDIAN = 40.2
+CLOSE_GAIN_MEDIAN = 33.8
 CLOSE_GAIN_LOG_SD = 0.55
 # Spatial pattern shape p(theta) = base + (1 - base) exp(kappa (cos(theta - centre) - 1)),
 # theta in radians around the ring; least-squares fit of the log active-RMS profiles.
@@ -121,6 +122,11 @@ DONNING_ROTATION_SD = 0.18
 # constant from the autocorrelation at 0.5 s.
 JITTER_LOG_SD = 0.15
 JITTER_TAU_S = 0.47
+# Pattern variability between repetitions of a gesture (log-sd per electrode, a fresh
+# draw at each start): spread of the per-hold log active RMS around the file's mean
+# profile (after removing each hold's common scale), less the estimation noise the
+# generator shows without it.
+REPETITION_LOG_SD = 0.11
 # Slow common jitter of the rest floor (the dataset's "hibernation" rest has slight hand
 # movements): excess log-envelope variance of the rest files over a steady floor (medians
 # over sessions) and its time constant from the 1 s autocorrelation.
@@ -129,7 +135,20 @@ REST_JITTER_TAU_S = 1.36
 # Healthy reaction delay (used by `healthy()` only): the real median onset delay after a
 # label change less the generator's own onset delay with no reaction delay (envelope lag,
 # activation). The myo-readings cues come every 5 s, so this includes anticipation.
-HEALTHY_REACTION_MEDIAN_S = 0.2
+HEALTHY_REACTION_MEDIAN_S = 0.245
+# Relaxing takes longer than starting: the real median release delay (halfway down after a
+# gesture-to-rest label change) less its onset delay, both against the generator's own.
+RELEASE_EXTRA_S = 0.05
+# Onset overshoot: effort starts at (1 + OVERSHOOT) x the hold level and decays with
+# OVERSHOOT_TAU_S; fitted to the real median onset profile of the summed envelope divided
+# by the generator's profile without overshoot. The gains above are hold levels.
+OVERSHOOT = 0.93
+OVERSHOOT_TAU_S = 1.26
+# The onset burst recruits a slightly different pattern (fresh log-normal per-electrode
+# factors per repetition, weighted by the burst's share of the effort): from the spread
+# across electrodes of log(RMS 0.4..1.2 s / RMS 3..4.75 s after the label change), real
+# against the generator without it.
+ONSET_PATTERN_LOG_SD = 0.3
 
 # ----------------------------------------------------------------------------------------
 # Assumed constants: stroke-specific effects and dynamics the recordings cannot calibrate.
@@ -223,6 +242,11 @@ class SubjectParams:
     lift_synergy: float  # flexor synergy when the arm is lifted (x close_gain)
     reaction_median_s: float
     reaction_log_sd: float
+    release_extra_s: float  # extra delay before relaxing after a relax cue
+    repetition_log_sd: float  # pattern variability between repetitions of a gesture
+    overshoot: float  # onset overshoot of the effort (fraction of the hold level)
+    overshoot_tau_s: float  # its decay time constant
+    onset_pattern_log_sd: float  # per-electrode pattern difference of the onset burst
     fatigue_tau_s: float
     recovery_tau_s: float
     fatigue_depth: float
@@ -341,6 +365,11 @@ def make_subject(
         lift_synergy=LIFT_SYNERGY * elbow_flex,
         reaction_median_s=float(reaction_median_s),
         reaction_log_sd=REACTION_LOG_SD,
+        release_extra_s=RELEASE_EXTRA_S,
+        repetition_log_sd=REPETITION_LOG_SD,
+        overshoot=OVERSHOOT,
+        overshoot_tau_s=OVERSHOOT_TAU_S,
+        onset_pattern_log_sd=ONSET_PATTERN_LOG_SD,
         fatigue_tau_s=FATIGUE_TAU_S / (1.0 + 2.0 * flex_idx),
         recovery_tau_s=RECOVERY_TAU_S,
         fatigue_depth=FATIGUE_DEPTH,
@@ -409,10 +438,18 @@ class SubjectStream:
         self._t = 0  # raw samples generated so far (pre-roll excluded)
         self._cue: int | None = None  # last instructed intent
         self._act: int = RELAX  # realised intent
-        self._pending: list[tuple[int, int]] = []  # (raw sample index, intent)
+        # (raw sample index, intent, repetition pattern factors, onset-burst factors)
+        self._pending: list[tuple[int, int, np.ndarray, np.ndarray]] = []
+        self._rep_ext = np.ones(N_CHANNELS)
+        self._rep_flex = np.ones(N_CHANNELS)
+        self._burst_ext = np.ones(N_CHANNELS)
+        self._burst_flex = np.ones(N_CHANNELS)
         self._last_switch = 0
         self._e_open = 0.0
         self._e_close = 0.0
+        self._burst_open = 0.0  # remaining onset overshoot of the current repetition
+        self._burst_close = 0.0
+        self._prev_act = RELAX
         self._fatigue = 0.0
         self._jit = self._rng.standard_normal(5)  # AR(1) states: ext, flex, tone, prox, rest
         self._w_hist = self._rng.standard_normal((len(self._taps) - 1, N_CHANNELS))
@@ -476,8 +513,13 @@ class SubjectStream:
 
     # -- internals ----------------------------------------------------------------------
 
-    def _realise(self, cue: np.ndarray, preroll: bool) -> np.ndarray:
-        """Realised intent per raw sample: each cue change takes effect after a delay."""
+    def _realise(
+        self, cue: np.ndarray, preroll: bool
+    ) -> tuple[np.ndarray, list[np.ndarray]]:
+        """Realised intent per raw sample (each cue change takes effect after a reaction
+        delay) and per-sample (n, 8) pattern factors: repetition and onset-burst factors of
+        the extensor and flexor groups (fresh draws each time an open or a close starts,
+        kept while it decays)."""
         n = cue.shape[0]
         s = self.subject
         if self._cue is None:  # the subject is already in the first instructed state
@@ -485,28 +527,47 @@ class SubjectStream:
             self._act = self._cue
             self._e_open = 1.0 if self._act == OPEN else 0.0
             self._e_close = 1.0 if self._act == CLOSE else 0.0
+            self._prev_act = self._act
+        fac = [np.empty((n, N_CHANNELS)) for _ in range(4)]  # rep ext/flex, burst ext/flex
         if preroll:
-            return np.full(n, self._act)
+            for f, v in zip(fac, self._factors(), strict=True):
+                f[:] = v
+            return np.full(n, self._act), fac
         t0 = self._t
         changes = np.flatnonzero(np.diff(np.r_[self._cue, cue]) != 0)
         for k in changes:
-            z = float(self._cue_rng.standard_normal())
-            delay = s.reaction_median_s * np.exp(s.reaction_log_sd * z)
+            z = self._cue_rng.standard_normal(1 + N_CHANNELS)
+            delay = s.reaction_median_s * np.exp(s.reaction_log_sd * float(z[0]))
+            if int(cue[k]) == RELAX:
+                delay += s.release_extra_s
             at = max(t0 + int(k) + int(round(delay * RAW_RATE_HZ)), self._last_switch)
             self._last_switch = at
-            self._pending.append((at, int(cue[k])))
+            zb = self._cue_rng.standard_normal(N_CHANNELS)
+            sd_r, sd_b = s.repetition_log_sd, s.onset_pattern_log_sd
+            vec = np.exp(sd_r * z[1:] - sd_r**2)
+            burst = np.exp(sd_b * zb - sd_b**2)
+            self._pending.append((at, int(cue[k]), vec, burst))
         if n:
             self._cue = int(cue[-1])
         act = np.empty(n, dtype=int)
         pos = 0
         while pos < n:
             if self._pending and self._pending[0][0] <= t0 + pos:
-                self._act = self._pending.pop(0)[1]
+                _, self._act, vec, burst = self._pending.pop(0)
+                if self._act == OPEN:
+                    self._rep_ext, self._burst_ext = vec, burst
+                elif self._act == CLOSE:
+                    self._rep_flex, self._burst_flex = vec, burst
                 continue
             stop = n if not self._pending else min(n, self._pending[0][0] - t0)
             act[pos:stop] = self._act
+            for f, v in zip(fac, self._factors(), strict=True):
+                f[pos:stop] = v
             pos = stop
-        return act
+        return act, fac
+
+    def _factors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        return self._rep_ext, self._rep_flex, self._burst_ext, self._burst_flex
 
     def _raw(
         self, cue: np.ndarray, tendon: np.ndarray, lifted: np.ndarray, preroll: bool = False
@@ -514,26 +575,41 @@ class SubjectStream:
         """Continuous (unquantised, unclipped) raw signal for `cue` (one row per sample)."""
         s = self.subject
         n = cue.shape[0]
-        act = self._realise(cue, preroll)
+        act, (rep_ext, rep_flex, burst_ext, burst_flex) = self._realise(cue, preroll)
         dt = 1.0 / RAW_RATE_HZ
         a_up = 1.0 - np.exp(-dt / ACTIVATION_TAU_UP_S)
         a_dn = 1.0 - np.exp(-dt / ACTIVATION_TAU_DOWN_S)
         e_open = np.empty(n)
         e_close = np.empty(n)
+        beta_o = np.empty(n)  # share of the target that is onset overshoot
+        beta_c = np.empty(n)
         fat = np.empty(n)
         eo, ec, f = self._e_open, self._e_close, self._fatigue
+        bo, bc, pa = self._burst_open, self._burst_close, self._prev_act
         kf = dt / s.fatigue_tau_s
         kr = dt / s.recovery_tau_s
+        dec = float(np.exp(-dt / s.overshoot_tau_s))
         for i, a in enumerate(act.tolist()):
-            to = 1.0 if a == OPEN else 0.0
-            tc = 1.0 if a == CLOSE else 0.0
+            if a != pa:  # a new repetition starts with the dynamic overshoot
+                if a == OPEN:
+                    bo = s.overshoot
+                elif a == CLOSE:
+                    bc = s.overshoot
+                pa = a
+            to = 1.0 + bo if a == OPEN else 0.0
+            tc = 1.0 + bc if a == CLOSE else 0.0
+            bo *= dec
+            bc *= dec
             eo += (to - eo) * (a_up if to > eo else a_dn)
             ec += (tc - ec) * (a_up if tc > ec else a_dn)
-            f += kf * eo * (1.0 - f) - kr * (1.0 - eo) * f
+            f += kf * min(eo, 1.0) * (1.0 - f) - kr * (1.0 - min(eo, 1.0)) * f
             e_open[i] = eo
             e_close[i] = ec
+            beta_o[i] = bo / (1.0 + bo)
+            beta_c[i] = bc / (1.0 + bc)
             fat[i] = f
         self._e_open, self._e_close, self._fatigue = eo, ec, f
+        self._burst_open, self._burst_close, self._prev_act = bo, bc, pa
 
         draws = self._rng.standard_normal((n, 3 * N_CHANNELS + 5))
         w = draws[:, :N_CHANNELS]
@@ -570,11 +646,14 @@ class SubjectStream:
             + s.lift_synergy * lifted * j_prox
         )
         a_prox = s.close_gain * s.lift_gain * lifted * j_prox
-        p_ext = (1.0 - tendon)[:, None] * self._ext + tendon[:, None] * self._ext_ret
+        # the onset burst has its own pattern, blending into the hold's as it decays
+        rep_ext = rep_ext * (1.0 + beta_o[:, None] * (burst_ext - 1.0))
+        rep_flex = rep_flex * (1.0 + beta_c[:, None] * (burst_flex - 1.0))
+        p_ext = ((1.0 - tendon)[:, None] * self._ext + tendon[:, None] * self._ext_ret) * rep_ext
         amp2 = (
             (j_rest[:, None] * self._floor) ** 2
             + (a_ext[:, None] * p_ext) ** 2
-            + (a_flex[:, None] * self._flex) ** 2
+            + (a_flex[:, None] * self._flex * rep_flex) ** 2
             + (a_prox[:, None] * self._prox) ** 2
         )
 

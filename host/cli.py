@@ -316,17 +316,25 @@ def cmd_train(args: argparse.Namespace) -> int:
          f"({th_['l_close_source']}): cross-validated {th_['chosen']['correct']}/"
          f"{th_['chosen']['events']} correct events, {th_['chosen']['sustained_spurious']} "
          "spurious during sustained intent")
+    from codegen.errors import CodegenError
     from codegen.export import export_forest
+    X = np.concatenate([s.X[s.labelled] for s in tr.streams])
+    y = np.concatenate([s.labels[s.labelled] for s in tr.streams]).astype(np.int64)
     with staged_dir(Path(args.out), args.force) as tmp:
-        pkg = export_forest(tr.model, tmp / "package", model_id=rep["model_id"],
-                            extra_manifest=manifest_extra(
+        try:
+            pkg = export_forest(tr.model, tmp / "package", model_id=rep["model_id"],
+                                profile=args.profile, train_data=(X, y),
+                                extra_manifest=manifest_extra(
                                 sessions[0].rec.emg_mode, tr.l_open, tr.l_close, {
                                     "sessions": [s["name"] for s in rep["sessions"]],
                                     "profile": rep["profile"], "seed": rep["seed"],
                                     "labelling": sorted({s["labelling"]
                                                          for s in rep["sessions"]}),
                                 }))
-        rep["package"] = {"model.mpy_bytes": pkg.manifest["files"]["model.mpy"]["bytes"]}
+        except CodegenError as e:
+            raise Refused(f"the model package cannot be built for {args.profile}: {e}") from None
+        rep["package"] = {"backend": pkg.backend,
+                          "files": {k: v["bytes"] for k, v in pkg.manifest["files"].items()}}
         traces = []
         for k, (s, fr) in enumerate(zip(sessions, tr.streams, strict=True), start=1):
             tc = tr.cv_trace(k - 1)

@@ -66,6 +66,55 @@ class SerialTransport:
         self._s.close()
 
 
+class BleTransport:
+    """The device's BLE host-link service through bleak: connect, pair (the device
+    listens only to bonded, encrypted links), subscribe to TX, write RX."""
+
+    CHUNK = 20  # ATT payload at the default MTU
+
+    def __init__(self, address: str, backend: type | None = None, timeout: float = 10.0):
+        import asyncio
+
+        from bleak import BleakClient
+
+        from drivers import ble_link
+
+        self._rx_uuid, self._tx_uuid = ble_link.RX_UUID, ble_link.TX_UUID
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, daemon=True)
+        self._thread.start()
+        self._inbox: queue.Queue[bytes] = queue.Queue()
+        self._client = BleakClient(address, timeout=timeout, pair=True, backend=backend)
+        self._run(self._client.connect())
+        self._run(self._client.start_notify(self._tx_uuid, self._on_notify))
+
+    def _run(self, coro):  # type: ignore[no-untyped-def]
+        import asyncio
+
+        return asyncio.run_coroutine_threadsafe(coro, self._loop).result(timeout=30)
+
+    def _on_notify(self, _char: object, data: bytearray) -> None:
+        self._inbox.put(bytes(data))
+
+    def write(self, data: bytes) -> None:
+        for i in range(0, len(data), self.CHUNK):
+            self._run(self._client.write_gatt_char(self._rx_uuid, data[i:i + self.CHUNK],
+                                                   response=False))
+
+    def read(self) -> bytes:
+        try:
+            return self._inbox.get(timeout=0.02)
+        except queue.Empty:
+            return b""
+
+    def close(self) -> None:
+        try:
+            self._run(self._client.disconnect())
+        finally:
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(timeout=2)
+
+
 @dataclass(frozen=True)
 class Info:
     version: int

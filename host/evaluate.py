@@ -252,20 +252,30 @@ class ModelPackage:
 
 
 def load_package(path: str | Path) -> ModelPackage:
-    """A model package (``manifest.json`` + ``model.py``) for offline use: the generated
-    ``score`` is m2cgen's source, the same function the device runs compiled. ``path``
+    """A model package for offline use, scored by what the device runs: for the m2cgen
+    backend the generated ``model.py`` (the source of the device's ``model.mpy``), for the
+    compact backend the firmware's own ``core.forest`` walking ``forest.bin``. ``path``
     may be the package folder or a training output folder holding ``package/``."""
     d = Path(path)
     if (d / "package" / "manifest.json").is_file():
         d = d / "package"
     mf = d / "manifest.json"
-    src = d / "model.py"
-    if not mf.is_file() or not src.is_file():
-        raise FileNotFoundError(f"{path}: no model package (manifest.json and model.py)")
+    if not mf.is_file():
+        raise FileNotFoundError(f"{path}: no model package (no manifest.json)")
     try:
         manifest = json.loads(mf.read_text())
     except ValueError as e:
         raise Refused(f"{mf}: unreadable manifest: {e}") from None
+    if manifest.get("backend") == "compact":
+        from core import forest
+        try:
+            fo = forest.load(str(d / "forest.bin"), False)
+        except (OSError, forest.ForestError) as e:
+            raise Refused(f"{d / 'forest.bin'}: {e}") from None
+        return ModelPackage(dir=d, manifest=manifest, score=fo.score)
+    src = d / "model.py"
+    if not src.is_file():
+        raise FileNotFoundError(f"{path}: no model package (manifest.json and model.py)")
     name = f"_orthosis_model_{abs(hash(str(src.resolve())))}"
     spec = importlib.util.spec_from_file_location(name, src)
     assert spec is not None and spec.loader is not None

@@ -103,7 +103,11 @@ class Session:
 
     @property
     def name(self) -> str:
-        return str(self.meta.get("name") or Path(self.rec.source.split(" + ")[0]).stem)
+        """``meta["name"]``, else the source file's name without ``.session.csv``."""
+        if self.meta.get("name"):
+            return str(self.meta["name"])
+        base = Path(self.rec.source.split(" + ")[0]).name
+        return base[: -len(SUFFIX)] if base.endswith(SUFFIX) else Path(base).stem
 
     @property
     def subject(self) -> str:
@@ -460,8 +464,6 @@ def read_session(path: str | Path) -> Session:
         source=str(path),
         note=note,
     )
-    meta.setdefault("name", path.name[: -len(SUFFIX)] if path.name.endswith(SUFFIX)
-                    else path.stem)
     return Session(rec=rec, device=dev.astype(np.int8), position_mm=pos, force_n=force,
                    meta=meta)
 

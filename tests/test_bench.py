@@ -36,14 +36,14 @@ def test_bench_pipeline_reports_every_figure(tmp_path) -> None:
     rng = np.random.default_rng(1)
     payloads.write_bytes(rng.integers(0, 256, size=PAYLOADS * 16, dtype=np.uint8).tobytes())
 
-    got = bench.run_pipeline(image, root, payloads, "96K", {
+    got = bench.run_pipeline(image, root, payloads, "192K", {
         "BENCH_REPEAT": "1", "BENCH_STEPS": "100", "BENCH_WARMUP": "20"}, timeout=120)
 
     for key in bench.KEYS:
         assert key in got, key
         assert got[key] > 0, (key, got[key])
     assert got["mpy"] == 1  # the compiled image, not firmware/ source
-    assert 80 * 1024 < got["heap"] <= 96 * 1024  # usable part of the 96K heap
+    assert 160 * 1024 < got["heap"] <= 192 * 1024  # usable part of the 192K heap
     assert got["payloads"] == PAYLOADS
     assert got["frames"] == (2 * PAYLOADS - 40) // 4 + 1
     assert got["button_steps"] == 100 and got["emg_steps"] == 100

@@ -1,4 +1,6 @@
-"""codegen: export a random forest, run model.mpy on the MicroPython unix port, compare."""
+"""codegen: export a random forest, run model.mpy on the MicroPython unix port, compare.
+
+(The compact and C backends, budgets and the package checks are in test_codegen_backends.)"""
 
 from __future__ import annotations
 
@@ -10,6 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from sklearn.datasets import make_classification
+import m2cgen
+import sklearn
 from sklearn.ensemble import RandomForestClassifier, RandomForestRegressor
 
 from codegen import mpy
@@ -21,7 +25,9 @@ HEAP = "192K"
 HEAP_BYTES = 192 * 1024
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 REAL_FILE = DATA / "myo-readings" / "12345-1" / "2.txt"
-EXTRA = {"features": {"kind": "raw", "n": 8}, "thresholds": {"open": 0.6, "close": 0.4}}
+SPEC = {"emg_mode": 0x03, "rate_hz": 50, "channels": list(range(8)), "envelope_window": 40}
+EXTRA = {"features": SPEC, "l_open": 650, "l_close": 550, "median_window_s": 0.4,
+         "clinic": {"note": "any extra key rides along"}}
 
 
 def int_data(n: int = 1500, seed: int = 0, flip: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
@@ -96,14 +102,23 @@ def test_manifest(real_10x8) -> None:
     model, pkg, _ = real_10x8
     m = json.loads((pkg.dir / "manifest.json").read_text())
     assert m == pkg.manifest
-    assert m["format"] == 1 and m["model_id"] == "real-10x8"
+    assert m["format"] == 2 and m["model_id"] == "real-10x8"
+    assert m["backend"] == "m2cgen" and m["profile"] == "esp32s3"
     assert m["classes"] == [0, 1] and m["open_index"] == 1
     assert m["n_estimators"] == 10 and m["n_features"] == 8
     assert m["max_depth"] == max(t.tree_.max_depth for t in model.estimators_) <= 8
     assert m["n_nodes"] == sum(t.tree_.node_count for t in model.estimators_)
     assert datetime.fromisoformat(m["created"]).utcoffset().total_seconds() == 0
-    assert m["features"] == EXTRA["features"] and m["thresholds"] == EXTRA["thresholds"]
+    assert m["features"] == SPEC and m["clinic"] == EXTRA["clinic"]
+    assert (m["l_open"], m["l_close"], m["median_window_s"]) == (650, 550, 0.4)
+    assert m["sklearn"] == sklearn.__version__ and m["m2cgen"] == m2cgen.__version__
+    assert "mpy v6" in m["mpy_cross"]
+    b = m["budget"]
+    assert b["fits"] and 0 < b["ram_bytes"] <= b["ram_budget"] and b["heap"] == HEAP_BYTES
+    assert b["flash_bytes"] == m["files"]["model.mpy"]["bytes"] and "upper bound" in b["ram_note"]
+    assert m["training_data"] is None  # not given to this export
     assert set(m["files"]) == {"model.mpy"}
+    assert pkg.flashed() == ["manifest.json", "model.mpy"]
     for name, entry in m["files"].items():
         data = (pkg.dir / name).read_bytes()
         assert entry == {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}

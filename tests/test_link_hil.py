@@ -10,7 +10,9 @@ import time
 import numpy as np
 import pytest
 
-from core import faults, link
+from core import faults, frames, link
+from drivers import ble_link
+from drivers.bleutil import le_bytes
 from hil.emg_source import Replay
 from hil.plant import Plant, PlantParams
 from hil.rig import Rig
@@ -104,3 +106,60 @@ def test_host_link_end_to_end(session):
     assert streamed_s > RUN_S - 2.0
     assert abs(len(frames) / streamed_s - 50.0) < 0.5
     assert dev.corrupt_frames == 0
+
+
+def test_ble_link_needs_bonding_and_authentication(make_flash, split, tmp_path):
+    """The same protocol over the device's GATT server, through bleak's BleakClient on
+    an emulated radio backend: an unbonded link is ignored, a bonded one works, and a
+    provisioned secret is still needed to move the motor."""
+    from hil.bleak_backend import backend_for
+    from host.devlink import BleTransport
+
+    rec = split.test
+    flash = make_flash("button", with_package=False)
+    usb_port = SerialPort(pty=True)
+    rig = Rig(flash, Plant(PlantParams(), seed=9), Replay(rec.emg, rec.rate_hz, rec.emg_mode),
+              serial=usb_port, max_speed=10.0)
+    out: list = []
+    runner = threading.Thread(target=lambda: out.append(rig.run(40.0)), daemon=True)
+    runner.start()
+    # provisioning happens over USB only
+    usb = DeviceLink(SerialTransport(usb_port.path), timeout=10.0)
+    usb.wait_ready()
+    key = os.urandom(32)
+    usb.provision(key)
+
+    # an unbonded BLE link: the device does not listen
+    radio = rig.host_radio
+    heard: list[bytes] = []
+    radio.on_notify = lambda handle, data: heard.append(data)
+    radio.connect()
+    assert radio.connected.wait(10)
+    radio.pair(bond=False)
+    wire = bytearray(frames.MAX_WIRE + 1)
+    hello = link.body(link.HELLO)
+    n = frames.encode(hello, len(hello), wire)
+    time.sleep(0.3)
+    radio.write(le_bytes(ble_link.RX_UUID), bytes(wire[:n]))
+    time.sleep(0.5)
+    assert not heard  # no INFO, no telemetry over an unbonded link
+    radio.disconnect()
+    assert radio.disconnected.wait(10)
+    time.sleep(0.3)
+
+    ble = DeviceLink(BleTransport("orthosis", backend=backend_for(radio)), key=key,
+                     timeout=10.0)
+    info = ble.hello()
+    assert info.provisioned and info.device_id == usb.info.device_id
+    with pytest.raises(Refused) as e:  # no provisioning over the air, even when bonded
+        ble.request(link.body(link.PROVISION, os.urandom(32)), (link.ACK,))
+    assert e.value.reason == link.R_UNAUTH
+    ble.set_mode("host")
+    ble.tendon(0.25)
+    assert _wait(lambda: ble.telemetry and abs(ble.telemetry[-1][7] - 500) < 40)
+    ble.close()
+    usb.close()
+    runner.join(timeout=120)
+    res = out[0]
+    assert any("not bonded: ignored" in ln for ln in res.console)
+    assert any("encrypted and bonded" in ln for ln in res.console)

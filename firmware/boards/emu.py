@@ -114,7 +114,7 @@ class Board:
     def ble(self):
         import bluetooth  # the emulated module installed beside this board
 
-        bluetooth._attach(self)
+        bluetooth._attach(self)  # type: ignore[attr-defined]  # emulator-only hook
         return bluetooth, bluetooth.BLE()
 
     def radio(self, op, payload):
@@ -180,7 +180,7 @@ class Board:
                 t_ev, event, n = struct.unpack_from("<QBH", body)
                 self._read_into(body, n)
                 self._t = t_ev  # the IRQ fires at the event's own time
-                bluetooth._dispatch(event, body, n)
+                bluetooth._dispatch(event, body, n)  # type: ignore[attr-defined]
         self._read_into(body, 2)
         n_rx = struct.unpack_from("<H", body)[0]
         if self._in_pos >= self._in_len:

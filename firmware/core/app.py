@@ -74,6 +74,8 @@ class App:
         self._rx = bytearray(64)
         self.myo = None
         self.myo_state = 0
+        self.ble_server = None
+        self.ble = None
         self.duty = 0
         self.override = False  # button held in EMG mode
         self.host_fraction = 0.0
@@ -137,10 +139,32 @@ class App:
             self.myo = MyoCentral(bt, ble, self.emg_mode, self._on_notify, self.board.ticks_us,
                                   ticks.diff, self._myo_log,
                                   bytes.fromhex(addr) if addr else None)
+            ble.irq(self._ble_irq)
             self.myo.start()
         except Exception as e:
             self.myo = None
             self.log.event("E", "MYO", "EMG link not started: %r" % (e,))
+            return
+        try:
+            from drivers.ble_link import BleLink
+
+            self.ble_server = BleLink(bt, ble, "orthosis-%s" % _hex(self.board.DEVICE_ID[-2:]),
+                                      self._myo_log)
+            self.ble = link.Link("ble", self.ble_server.write, self.auth, self._on_message,
+                                 False)
+            self.ble_server.link = self.ble
+        except Exception as e:
+            self.ble_server = None
+            self.log.event("E", "BLE", "host link over BLE not started: %r" % (e,))
+
+    def _ble_irq(self, event, data):
+        """One radio, two roles: the host-link server's events, else the Myo central's."""
+        server = self.ble_server
+        if server is not None and server.irq(event, data):
+            return
+        central = self.myo
+        if central is not None:
+            central.irq(event, data)
 
     def _myo_log(self, code, text):
         self.log.event("I", code, text)
@@ -221,6 +245,9 @@ class App:
             self.auth.rejected, self.usb.decoder.bad,
         )
         self.usb.send(link.TELEMETRY, rec)
+        server = self.ble_server
+        if self.ble is not None and server is not None and server.secure:
+            self.ble.send(link.TELEMETRY, rec)
 
     def _read_loadcell(self, now):
         cell = self.board.loadcell
@@ -274,6 +301,8 @@ class App:
         self._poll_link()
         if self.myo is not None:
             self.myo_state = self.myo.poll(now)
+        if self.ble_server is not None:
+            self.ble_server.poll()
         self._drain()
         self._read_loadcell(now)
         x = self.tendon.measure(self.board.encoder())
@@ -382,6 +411,10 @@ class App:
                            "overruns=%d" % (self.steps, self.frames, self.heap_peak,
                                             self.heap_hw, self.bad_payloads,
                                             self.overruns))
+
+
+def _hex(b):
+    return "".join("%02x" % x for x in b)
 
 
 def run(board):

@@ -15,6 +15,7 @@ from array import array
 from micropython import const
 
 from core import myo
+from drivers.bleutil import advertises, le_bytes
 
 _IRQ_SCAN_RESULT = const(5)
 _IRQ_SCAN_DONE = const(6)
@@ -76,7 +77,7 @@ class MyoCentral:
             _uuid16(bt, 0x0105), _uuid16(bt, 0x0205), _uuid16(bt, 0x0305), _uuid16(bt, 0x0405),
             bt.UUID(_BATTERY_CHAR),
         )
-        self._control = _le_bytes(myo.UUID_BASE % myo.CONTROL_SERVICE)
+        self._control = le_bytes(myo.UUID_BASE % myo.CONTROL_SERVICE)
         self._cccd = bt.UUID(_CCCD)
         self._value = array("H", [0] * _NSLOTS)
         self._cccd_h = array("H", [0] * _NSLOTS)
@@ -115,7 +116,7 @@ class MyoCentral:
                         self._on_emg(i, payload)
                         return
         elif event == _IRQ_SCAN_RESULT:
-            if not self._found and _advertises(data[4], self._control):
+            if not self._found and advertises(data[4], self._control):
                 self._addr_type = data[0]
                 self._addr[:] = data[1]
                 self._found = True
@@ -155,8 +156,8 @@ class MyoCentral:
     # control task ------------------------------------------------------------------------
 
     def start(self):
+        """Radio on and connecting; the caller routes the radio's IRQs to irq()."""
         self._ble.active(True)
-        self._ble.irq(self.irq)
         self._scan_or_connect(self._ticks())
 
     def streaming(self):
@@ -269,28 +270,3 @@ class MyoCentral:
             self.state = STREAMING
             self._backoff = _BACKOFF_MIN_US
             self._log("MYO", "streaming EMG mode %d, battery %d%%" % (self.emg_mode, self.battery))
-
-
-def _le_bytes(text):
-    """A 128-bit UUID string as it appears in advertising data (little-endian)."""
-    h = text.replace("-", "")
-    return bytes(int(h[30 - 2 * i:32 - 2 * i], 16) for i in range(16))
-
-
-def _advertises(adv, service):
-    """True if advertising data lists the 128-bit service UUID (AD types 0x06/0x07)."""
-    i = 0
-    n = len(adv)
-    while i + 1 < n:
-        ln = adv[i]
-        if ln == 0 or i + 1 + ln > n:
-            return False
-        t = adv[i + 1]
-        if t == 0x06 or t == 0x07:
-            j = i + 2
-            while j + 16 <= i + 1 + ln:
-                if bytes(adv[j:j + 16]) == service:
-                    return True
-                j += 16
-        i += 1 + ln
-    return False

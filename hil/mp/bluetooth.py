@@ -28,6 +28,9 @@ OP_DISC_CHR = const(7)
 OP_DISC_DSC = const(8)
 OP_READ = const(9)
 OP_WRITE = const(10)
+OP_GATTS_REGISTER = const(11)
+OP_ADVERTISE = const(12)
+OP_GATTS_NOTIFY = const(13)
 
 _link = None  # the emulated board, set by _attach()
 _ble = None
@@ -81,7 +84,11 @@ class BLE:
             _ble = object.__new__(cls)
             _ble._active = False
             _ble._handler = None
-            _ble._config = {"mtu": 23, "gap_name": "orthosis", "mac": (0, b"\x02\x00\x00\x00\x00\x01")}
+            _ble._config = {"mtu": 23, "gap_name": "orthosis", "bond": False, "mitm": False,
+                            "le_secure": False, "io": 3,
+                            "mac": (0, b"\x02\x00\x00\x00\x00\x01")}
+            _ble._values = {}
+            _ble._next_handle = 0x0100
         return _ble
 
     def __init__(self):
@@ -142,6 +149,46 @@ class BLE:
         self._need_active()
         _link.radio(OP_WRITE, struct.pack("<HHB", conn_handle, value_handle, mode) + bytes(data))
 
+    # GATT server (peripheral role) -------------------------------------------------------
+
+    def gatts_register_services(self, services):
+        """Handles as NimBLE assigns them: service, then each characteristic's declaration
+        and value (and a CCCD after notify/indicate values)."""
+        self._need_active()
+        out = []
+        layout = bytearray()
+        for _uuid, chars in services:
+            self._next_handle += 1  # service declaration
+            handles = []
+            for cuuid, flags in chars:
+                self._next_handle += 2  # declaration + value
+                h = self._next_handle
+                handles.append(h)
+                self._values[h] = b""
+                layout += struct.pack("<HH", h, flags) + bytes([len(cuuid._b)]) + cuuid._b
+                if flags & (FLAG_NOTIFY | FLAG_INDICATE):
+                    self._next_handle += 1  # CCCD
+            out.append(tuple(handles))
+        _link.radio(OP_GATTS_REGISTER, bytes(layout))
+        return tuple(out)
+
+    def gatts_read(self, value_handle):
+        return self._values[value_handle]
+
+    def gatts_write(self, value_handle, data, send_update=False):
+        self._values[value_handle] = bytes(data)
+
+    def gatts_notify(self, conn_handle, value_handle, data=None):
+        self._need_active()
+        if data is None:
+            data = self._values[value_handle]
+        _link.radio(OP_GATTS_NOTIFY, struct.pack("<HH", conn_handle, value_handle) + bytes(data))
+
+    def gap_advertise(self, interval_us, adv_data=None, resp_data=None, connectable=True):
+        self._need_active()
+        _link.radio(OP_ADVERTISE, struct.pack("<i", -1 if interval_us is None else interval_us)
+                    + bytes(adv_data or b""))
+
 
 def _dispatch(event, buf, n):
     """Called by the emulated board with one encoded IRQ event (layouts in hil/myo.py)."""
@@ -173,6 +220,15 @@ def _dispatch(event, buf, n):
         data = struct.unpack_from("<HH", buf)
     elif event == 6:  # SCAN_DONE
         data = ()
+    elif event in (1, 2):  # CENTRAL_CONNECT / DISCONNECT
+        conn, addr_type = struct.unpack_from("<HB", buf)
+        data = (conn, addr_type, mv[3:9])
+    elif event == 3:  # GATTS_WRITE: the value lands in the local table first
+        conn, handle = struct.unpack_from("<HH", buf)
+        ble._values[handle] = bytes(mv[4:])
+        data = (conn, handle)
+    elif event == 28:  # ENCRYPTION_UPDATE
+        data = struct.unpack_from("<HBBBB", buf)
     else:
         data = (bytes(mv),)
     ble._handler(event, data)

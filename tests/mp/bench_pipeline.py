@@ -216,6 +216,7 @@ def bench_steps(name, board, mode, steps, warmup, src=None):
             print("# " + line)
         emit(name + "_refused", 1)
         return
+    board.attach(app)  # the benchmark plays the armband: payloads go to the IRQ handler
     app.start()
     app.started = True
     app.housekeeping()
@@ -259,7 +260,7 @@ def bench_steps(name, board, mode, steps, warmup, src=None):
                 gc_total += ticks_diff(ticks_us(), t0)
                 gcs += 1
         board.duties.clear()
-        board.records.clear()
+        board.tx = bytearray()  # the host link's output, nobody listening
         board.sleep_until(add(now, period))
     if src is not None:
         src.close()

@@ -1,9 +1,9 @@
 """Host-link framing on both interpreters: round trips, corruption, resync, and a
 decoder that allocates nothing while it eats garbage (heap locked under MicroPython)."""
 import micropython
+from fakeboard import LCG, raises
 
 from core import frames
-from fakeboard import LCG, raises
 
 
 def _wire(body):
