@@ -1,7 +1,9 @@
-"""A bleak backend over the emulated radio, so the host's real `bleak.BleakClient` code
-talks to the emulated device (no BlueZ, CoreBluetooth or WinRT stack exists here).
+"""Bleak backends over the emulated radio, so the host's real `bleak.BleakClient` code
+talks to the emulated device or armband (no BlueZ, CoreBluetooth or WinRT stack exists
+here).
 
-    BleakClient(address, backend=backend_for(rig.host_radio))
+    BleakClient(address, backend=backend_for(rig.host_radio))      # the orthosis
+    BleakClient(address, backend=myo_backend_for(EmulatedMyo(...)))  # a Myo, directly
 
 BleakClient's front end (characteristic lookup, notify wrapping, pairing flags) runs as
 is; only the OS radio layer underneath is the emulator's.
@@ -20,6 +22,7 @@ from bleak.backends.service import BleakGATTService, BleakGATTServiceCollection
 from bleak.exc import BleakError
 
 from hil.ble_host import EmulatedHostAdapter
+from hil.myo import EmulatedMyo
 from host.firmware import use_firmware
 
 use_firmware()
@@ -108,3 +111,135 @@ def backend_for(adapter: EmulatedHostAdapter) -> type[BaseBleakClient]:
             adapter.on_notify = None
 
     return EmulatedBleakBackend
+
+
+def myo_backend_for(myo: EmulatedMyo, speed: float = 1.0) -> type[BaseBleakClient]:
+    """A bleak backend whose radio reaches an emulated Myo directly (the paper's setup
+    without the orthosis: a PC and an armband). The armband's clock runs at `speed`
+    times wall time in a pump thread."""
+    import threading
+
+    from hil import myo as emu
+
+    class EmulatedMyoBackend(BaseBleakClient):
+        def __init__(self, address_or_ble_device: Any, **kwargs: Any) -> None:
+            super().__init__(address_or_ble_device,
+                             disconnected_callback=kwargs.get("disconnected_callback"),
+                             timeout=kwargs.get("timeout", 10.0))
+            self._conn: int | None = None
+            self._callbacks: dict[int, NotifyCallback] = {}
+            self._reads: dict[int, bytes] = {}
+            self._lock = threading.Lock()
+            self._t0 = time.monotonic()
+            self._stop = threading.Event()
+            self._loop: asyncio.AbstractEventLoop | None = None
+            self._pump = threading.Thread(target=self._run, daemon=True)
+
+        def _now(self) -> int:
+            return round((time.monotonic() - self._t0) * speed * 1e6)
+
+        def _run(self) -> None:
+            while not self._stop.is_set():
+                with self._lock:
+                    events = myo.events_until(self._now())
+                for _t, code, payload in events:
+                    self._event(code, payload)
+                time.sleep(0.002)
+
+        def _event(self, code: int, payload: bytes) -> None:
+            if code == emu.PERIPHERAL_CONNECT:
+                self._conn = int.from_bytes(payload[:2], "little")
+            elif code == emu.PERIPHERAL_DISCONNECT:
+                self._conn = None
+            elif code == emu.READ_RESULT:
+                self._reads[int.from_bytes(payload[2:4], "little")] = bytes(payload[4:])
+            elif code == emu.NOTIFY:
+                handle = int.from_bytes(payload[2:4], "little")
+                cb = self._callbacks.get(handle)
+                if cb is not None and self._loop is not None:
+                    self._loop.call_soon_threadsafe(cb, bytearray(payload[4:]))
+
+        def _request(self, op: int, payload: bytes) -> None:
+            with self._lock:
+                myo.request(self._now(), op, payload)
+
+        @property
+        def mtu_size(self) -> int:
+            return 23
+
+        @property
+        def is_connected(self) -> bool:
+            return self._conn is not None
+
+        async def connect(self, pair: bool, **kwargs: Any) -> None:
+            self._loop = asyncio.get_running_loop()
+            self._pump.start()
+            self._request(emu.OP_CONNECT, bytes((0,)) + (2000).to_bytes(4, "little")
+                          + emu.ADDRESS)
+            deadline = time.monotonic() + self._timeout
+            while self._conn is None:
+                if time.monotonic() > deadline:
+                    raise BleakError(f"Myo {self.address} did not answer")
+                await asyncio.sleep(0.002)
+            coll = BleakGATTServiceCollection()
+            for s in myo.services:
+                svc = BleakGATTService(None, s.start, _uuid_str(s.uuid) if len(s.uuid) == 16
+                                       else f"0000{s.uuid[::-1].hex()}-0000-1000-8000-00805f9b34fb")
+                coll.add_service(svc)
+                for c in s.chars:
+                    props = [name for bit, name in _PROPS.items() if c.props & bit]
+                    u = (_uuid_str(c.uuid) if len(c.uuid) == 16
+                         else f"0000{c.uuid[::-1].hex()}-0000-1000-8000-00805f9b34fb")
+                    coll.add_characteristic(BleakGATTCharacteristic(
+                        None, c.value_handle, u, props, lambda: 20, svc))  # type: ignore[arg-type]
+            self.services = coll
+
+        async def disconnect(self) -> None:
+            if self._conn is not None:
+                self._request(emu.OP_DISCONNECT, self._conn.to_bytes(2, "little"))
+            self._stop.set()
+
+        async def pair(self, *args: Any, **kwargs: Any) -> None:
+            raise BleakError("the Myo does not pair")
+
+        async def unpair(self) -> None:
+            raise BleakError("the Myo does not pair")
+
+        async def read_gatt_char(self, characteristic: BleakGATTCharacteristic,
+                                 **kwargs: Any) -> bytearray:
+            h = characteristic.handle
+            self._reads.pop(h, None)
+            self._request(emu.OP_READ, self._conn_bytes() + h.to_bytes(2, "little"))
+            while h not in self._reads:
+                await asyncio.sleep(0.002)
+            return bytearray(self._reads.pop(h))
+
+        def _conn_bytes(self) -> bytes:
+            if self._conn is None:
+                raise BleakError("Not connected")
+            return self._conn.to_bytes(2, "little")
+
+        async def read_gatt_descriptor(self, descriptor: Any, **kwargs: Any) -> bytearray:
+            raise BleakError("descriptors are not emulated")
+
+        async def write_gatt_char(self, characteristic: BleakGATTCharacteristic, data: Any,
+                                  response: bool) -> None:
+            self._request(emu.OP_WRITE, self._conn_bytes()
+                          + characteristic.handle.to_bytes(2, "little")
+                          + bytes((1 if response else 0,)) + bytes(data))
+            await asyncio.sleep(0.01)
+
+        async def write_gatt_descriptor(self, descriptor: Any, data: Any) -> None:
+            raise BleakError("descriptors are not emulated")
+
+        async def start_notify(self, characteristic: BleakGATTCharacteristic,
+                               callback: NotifyCallback, **kwargs: Any) -> None:
+            h = characteristic.handle
+            self._callbacks[h] = callback
+            self._request(emu.OP_WRITE, self._conn_bytes() + (h + 1).to_bytes(2, "little")
+                          + b"\x01\x01\x00")  # the CCCD follows the value handle
+
+        async def stop_notify(self, characteristic: BleakGATTCharacteristic) -> None:
+            self._callbacks.pop(characteristic.handle, None)
+
+    return EmulatedMyoBackend
