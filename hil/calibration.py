@@ -634,6 +634,25 @@ def onset_pattern_spread(sessions: dict[str, Session]) -> float:
     return float(np.median(out))
 
 
+def release_burst_ratio(sessions: dict[str, Session]) -> float:
+    """Median over rest periods in the gesture files of RMS(0.2..1 s after the relax label)
+    / RMS(2..4.75 s) on the electrode most specific to the other gesture of the session."""
+    out = []
+    for sess in sessions.values():
+        prof = {f: channel_rms(_take(sess[f][0], steady_runs(sess[f][1])))
+                for f in (OPEN_FILE, CLOSE_FILE)}
+        for f, other in ((OPEN_FILE, CLOSE_FILE), (CLOSE_FILE, OPEN_FILE)):
+            c = int(np.argmax(prof[other] / prof[f]))
+            emg, intent = sess[f]
+            for a, b, v in segments(intent):
+                if v != RELAX or a == 0 or b - a < 990:
+                    continue
+                burst = channel_rms(emg[a + 40 : a + 200])[c]
+                late = channel_rms(emg[a + 400 : a + 950])[c]
+                out.append(burst / late)
+    return float(np.median(out))
+
+
 def fit_dynamics(sessions: dict[str, Session], real: Sequence[SessionStats] | None = None
                  ) -> dict[str, float | tuple[float, ...]]:
     """Healthy reaction and release delays, onset overshoot and the gain correction, by
@@ -677,6 +696,16 @@ def fit_dynamics(sessions: dict[str, Session], real: Sequence[SessionStats] | No
     k_b = np.sqrt(max(o_p**2 - o_0**2, 1e-6)) / 0.3
     out["ONSET_PATTERN_LOG_SD"] = float(np.sqrt(max(o_real**2 - o_0**2, 0.0)) / k_b)
     out["_onset_spread_real_gen0"] = (o_real, o_0)
+    # release burst: secant iterations on the burst ratio
+    b_real = release_burst_ratio(sessions)
+    xs = [0.0, 0.5]
+    ys = [release_burst_ratio(synthetic_population(release_burst=x)) for x in xs]
+    for _ in range(3):
+        x_new = xs[-1] + (b_real - ys[-1]) * (xs[-1] - xs[-2]) / (ys[-1] - ys[-2] + 1e-9)
+        xs.append(float(np.clip(x_new, 0.0, 3.0)))
+        ys.append(release_burst_ratio(synthetic_population(release_burst=xs[-1])))
+    out["RELEASE_BURST"] = xs[-1]
+    out["_release_burst_ratio_real_gen"] = (b_real, ys[-1])
     out["_onset_profile_real"] = tuple(float(v) for v in p_real)
     out["_onset_profile_gen_no_overshoot"] = tuple(float(v) for v in p_gen)
     return out

@@ -127,6 +127,12 @@ JITTER_TAU_S = 0.47
 # profile (after removing each hold's common scale), less the estimation noise the
 # generator shows without it.
 REPETITION_LOG_SD = 0.11
+# Letting go of a fist is an active hand opening: the antagonist group bursts with effort
+# RELEASE_BURST (and symmetrically flexors after a wrist extension), decaying with
+# RELEASE_BURST_TAU_S (assumed). Amplitude fitted so that the RMS of the antagonist-specific
+# electrode 0.2..1 s after the relax label, over its late-rest RMS, matches the real median.
+RELEASE_BURST = 0.3
+RELEASE_BURST_TAU_S = 0.4
 # Slow common jitter of the rest floor (the dataset's "hibernation" rest has slight hand
 # movements): excess log-envelope variance of the rest files over a steady floor (medians
 # over sessions) and its time constant from the 1 s autocorrelation.
@@ -247,6 +253,8 @@ class SubjectParams:
     overshoot: float  # onset overshoot of the effort (fraction of the hold level)
     overshoot_tau_s: float  # its decay time constant
     onset_pattern_log_sd: float  # per-electrode pattern difference of the onset burst
+    release_burst: float  # antagonist effort burst on relaxing (fraction of full effort)
+    release_burst_tau_s: float
     fatigue_tau_s: float
     recovery_tau_s: float
     fatigue_depth: float
@@ -370,6 +378,8 @@ def make_subject(
         overshoot=OVERSHOOT,
         overshoot_tau_s=OVERSHOOT_TAU_S,
         onset_pattern_log_sd=ONSET_PATTERN_LOG_SD,
+        release_burst=RELEASE_BURST,
+        release_burst_tau_s=RELEASE_BURST_TAU_S,
         fatigue_tau_s=FATIGUE_TAU_S / (1.0 + 2.0 * flex_idx),
         recovery_tau_s=RECOVERY_TAU_S,
         fatigue_depth=FATIGUE_DEPTH,
@@ -449,6 +459,8 @@ class SubjectStream:
         self._e_close = 0.0
         self._burst_open = 0.0  # remaining onset overshoot of the current repetition
         self._burst_close = 0.0
+        self._release_open = 0.0  # remaining antagonist burst after letting go
+        self._release_close = 0.0
         self._prev_act = RELAX
         self._fatigue = 0.0
         self._jit = self._rng.standard_normal(5)  # AR(1) states: ext, flex, tone, prox, rest
@@ -589,17 +601,25 @@ class SubjectStream:
         kf = dt / s.fatigue_tau_s
         kr = dt / s.recovery_tau_s
         dec = float(np.exp(-dt / s.overshoot_tau_s))
+        ro, rc = self._release_open, self._release_close
+        dec_r = float(np.exp(-dt / s.release_burst_tau_s))
         for i, a in enumerate(act.tolist()):
-            if a != pa:  # a new repetition starts with the dynamic overshoot
-                if a == OPEN:
+            if a != pa:
+                if a == OPEN:  # a new repetition starts with the dynamic overshoot
                     bo = s.overshoot
                 elif a == CLOSE:
                     bc = s.overshoot
+                elif pa == CLOSE:  # letting go of a grip: antagonist (extensor) burst
+                    ro = s.release_burst
+                elif pa == OPEN:
+                    rc = s.release_burst
                 pa = a
-            to = 1.0 + bo if a == OPEN else 0.0
-            tc = 1.0 + bc if a == CLOSE else 0.0
+            to = 1.0 + bo if a == OPEN else ro
+            tc = 1.0 + bc if a == CLOSE else rc
             bo *= dec
             bc *= dec
+            ro *= dec_r
+            rc *= dec_r
             eo += (to - eo) * (a_up if to > eo else a_dn)
             ec += (tc - ec) * (a_up if tc > ec else a_dn)
             f += kf * min(eo, 1.0) * (1.0 - f) - kr * (1.0 - min(eo, 1.0)) * f
@@ -610,6 +630,7 @@ class SubjectStream:
             fat[i] = f
         self._e_open, self._e_close, self._fatigue = eo, ec, f
         self._burst_open, self._burst_close, self._prev_act = bo, bc, pa
+        self._release_open, self._release_close = ro, rc
 
         draws = self._rng.standard_normal((n, 3 * N_CHANNELS + 5))
         w = draws[:, :N_CHANNELS]

@@ -146,7 +146,7 @@ def test_forest_too_big_for_a_profile_is_refused(split, tmp_path: Path) -> None:
     assert not (tmp_path / "big" / "manifest.json").exists()  # nothing a flash could pick up
 
 
-def test_m2cgen_ram_measured_at_the_profile_heap(demo_model, tmp_path: Path) -> None:
+def test_compact_ram_same_at_either_heap_and_below_m2cgen(demo_model, tmp_path: Path) -> None:
     pkg = _export(demo_model, tmp_path / "p", "esp32s3")
     r = measure_ram(compact_loader(compact_bin(demo_model, tmp_path)), "96K")
     assert r["fits"] and r["fast"] is True

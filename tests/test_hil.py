@@ -222,9 +222,19 @@ def _unsilence(r: Rig) -> None:
     r.myo.drop_p = 0.0
 
 
+def _garble(r: Rig) -> None:
+    r.myo.corrupt_p = 1.0  # link up, every payload truncated or oversized
+    r.last_before_silence = r.myo.last_sent_us
+
+
+def _ungarble(r: Rig) -> None:
+    r.myo.corrupt_p = 0.0
+
+
 MYO_FAULTS = {
     # kind: (inject, restore, fault observable at the cut itself?)
     "silent": (_silence, _unsilence, False),
+    "corrupt": (_garble, _ungarble, False),
     "disconnect": (lambda r: r.myo.disconnect(r.plant.t_us), lambda r: None, True),
     "sleep": (lambda r: r.myo.sleep(r.plant.t_us), lambda r: r.myo.wake(r.plant.t_us), True),
     "new-firmware": (lambda r: r.myo.sleep(r.plant.t_us),
@@ -268,6 +278,26 @@ def test_myo_fault_releases_then_waits_for_settle_and_close(emg_rig, split, kind
     assert tel["command"][max(k - 1, 0)] == 0  # resumed on CLOSE, never straight into open
     if kind == "new-firmware":
         assert any("firmware 1.7.0" in ln for ln in res.console)
+    if kind == "corrupt":
+        assert [ln for ln in res.console if ln.split()[2:3] == ["BAD_PAYLOAD"]]
+
+
+def test_reconnect_backoff_is_bounded_and_each_link_is_set_up_fully(emg_rig):
+    """Armband away for 20 s: the central keeps retrying, never more than 4 s apart, and
+    is back within one backoff period of the armband's return; every connection sets
+    never-sleep and the EMG mode, subscribes, reads the battery and vibrates once."""
+    rig = emg_rig()
+    rig.at(5.0, lambda r: r.myo.sleep(r.plant.t_us))
+    rig.at(25.0, lambda r: r.myo.wake(r.plant.t_us))
+    res = rig.run(32.0)
+    retries = [float(ln.split()[0]) for ln in res.console if " retry in " in ln]
+    gaps = np.diff([t for t in retries if 5000 <= t <= 25000])
+    assert len(gaps) >= 3 and gaps.max() <= 4000 + 2100  # backoff cap + connect timeout
+    back = [float(ln.split()[0]) for ln in res.console if "streaming EMG" in ln]
+    assert len(back) == 2 and back[1] - 25000 <= 4000 + 2100 + 500
+    assert rig.myo.vibrations == 2
+    assert rig.myo.commands.count(bytes((0x09, 1, 1))) == 2
+    assert any("battery 85%" in ln for ln in res.console)
 
 
 def test_corrupt_payloads_are_dropped_counted_and_never_move(emg_rig):
