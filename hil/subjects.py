@@ -126,12 +126,12 @@ JITTER_TAU_S = 0.47
 # draw at each start): spread of the per-hold log active RMS around the file's mean
 # profile (after removing each hold's common scale), less the estimation noise the
 # generator shows without it.
-REPETITION_LOG_SD = 0.11
+REPETITION_LOG_SD = 0.10
 # Letting go of a fist is an active hand opening: the antagonist group bursts with effort
 # RELEASE_BURST (and symmetrically flexors after a wrist extension), decaying with
 # RELEASE_BURST_TAU_S (assumed). Amplitude fitted so that the RMS of the antagonist-specific
 # electrode 0.2..1 s after the relax label, over its late-rest RMS, matches the real median.
-RELEASE_BURST = 0.3
+RELEASE_BURST = 0.25
 RELEASE_BURST_TAU_S = 0.4
 # Slow common jitter of the rest floor (the dataset's "hibernation" rest has slight hand
 # movements): excess log-envelope variance of the rest files over a steady floor (medians
@@ -144,7 +144,7 @@ REST_JITTER_TAU_S = 1.36
 HEALTHY_REACTION_MEDIAN_S = 0.245
 # Relaxing takes longer than starting: the real median release delay (halfway down after a
 # gesture-to-rest label change) less its onset delay, both against the generator's own.
-RELEASE_EXTRA_S = 0.05
+RELEASE_EXTRA_S = 0.02
 # Onset overshoot: effort starts at (1 + OVERSHOOT) x the hold level and decays with
 # OVERSHOOT_TAU_S; fitted to the real median onset profile of the summed envelope divided
 # by the generator's profile without overshoot. The gains above are hold levels.
@@ -154,7 +154,7 @@ OVERSHOOT_TAU_S = 1.26
 # factors per repetition, weighted by the burst's share of the effort): from the spread
 # across electrodes of log(RMS 0.4..1.2 s / RMS 3..4.75 s after the label change), real
 # against the generator without it.
-ONSET_PATTERN_LOG_SD = 0.3
+ONSET_PATTERN_LOG_SD = 0.54
 
 # ----------------------------------------------------------------------------------------
 # Assumed constants: stroke-specific effects and dynamics the recordings cannot calibrate.

@@ -75,6 +75,10 @@ def _say(msg: str) -> None:
     print(msg, flush=True)
 
 
+def _err_plain(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
 def _err(msg: str) -> None:
     print(f"orthosis: error: {msg}", file=sys.stderr, flush=True)
 
@@ -374,10 +378,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                for s in sessions]
     names = _unique([r.session.name for r in results])
     out_json = []
+    say = _err_plain if args.json else _say  # --json: stdout carries only the JSON
     for name, r in zip(names, results, strict=True):
         m = r.metrics
         lat = m["median_latency_s"]
-        _say(f"{name}: accuracy {100 * m['accuracy']:.1f} %, correct events "
+        say(f"{name}: accuracy {100 * m['accuracy']:.1f} %, correct events "
              f"{m['n_correct']}/{m['n_events']}, median latency "
              f"{'n/a' if lat is None else f'{1000 * lat:.0f} ms'}, spurious "
              f"{m['spurious_changes_per_min']:.2f}/min "
@@ -385,8 +390,6 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         j = r.to_json()
         j["name"] = name
         out_json.append(j)
-    if args.json:
-        print(json.dumps(out_json, indent=1))
     if args.out is not None:
         with staged_dir(Path(args.out), args.force) as tmp:
             for name, r, j in zip(names, results, out_json, strict=True):
@@ -394,7 +397,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 d.mkdir()
                 (d / "evaluation.json").write_text(json.dumps(j, indent=1) + "\n")
                 _save_trace(d / "trace.npz", r)
-        _say(f"wrote {args.out}/ ({len(results)} evaluation(s))")
+        say(f"wrote {args.out}/ ({len(results)} evaluation(s))")
+    if args.json:
+        print(json.dumps(out_json, indent=1))
     return EXIT_OK
 
 

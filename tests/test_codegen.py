@@ -9,11 +9,11 @@ import json
 from datetime import datetime
 from pathlib import Path
 
+import m2cgen
 import numpy as np
 import pytest
-from sklearn.datasets import make_classification
-import m2cgen
 import sklearn
+from sklearn.datasets import make_classification
 from sklearn.ensemble import RandomForestClassifier, RandomForestRegressor
 
 from codegen import mpy

@@ -25,7 +25,7 @@ def test_trace_figure_is_a_png_with_both_panels(tmp_path: Path) -> None:
     labels[100:300] = 1
     labels[300:320] = -1  # unlabelled gap
     cmd = np.roll(np.clip(labels, 0, 1), 12)
-    p2 = (cmd * 1700 + 150).astype(int)
+    p2 = cmd.astype(int) * 1700 + 150
     emg_t = np.arange(4 * n) / 200.0
     emg = np.random.default_rng(0).integers(-128, 128, (4 * n, 8))
     events = [{"t_s": 2.0, "label": "open", "correct": True},

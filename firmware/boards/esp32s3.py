@@ -2,12 +2,16 @@
 
 Implements docs/board-interface.md with the MicroPython esp32 port: machine.PWM on a
 DRV8833-style H-bridge, machine.Encoder (a PCNT unit) on the motor encoder, the HX711
-driver on two pins, a pulled-up push button and one WS2812 status LED.
+driver on two pins, a pulled-up push button, one WS2812 status LED, the NimBLE radio
+(`bluetooth`) and the USB CDC port for the host link.
 """
 
+import select
+import sys
 import time
 
 import machine
+import micropython
 import neopixel
 from machine import PWM, Encoder, Pin
 from micropython import const
@@ -44,6 +48,7 @@ _COLOURS = {
     status.FAULT_MODEL: (40, 0, 0),  # red: model refused
 }
 _UNKNOWN = (24, 24, 24)
+_REPL_WINDOW_MS = const(3000)
 
 
 class Board:
@@ -84,6 +89,12 @@ class Board:
         self._np = neopixel.NeoPixel(Pin(LED, Pin.OUT), 1)
         self._led = -1
         self.led(status.BOOT)
+        uid = machine.unique_id()
+        self.DEVICE_ID = bytes(8 - len(uid)) + uid if len(uid) < 8 else uid[-8:]
+        self._boot_ms = time.ticks_ms()
+        self._raw = False
+        self._poll = select.poll()
+        self._poll.register(sys.stdin, select.POLLIN)
 
     def sleep_until(self, t: int) -> None:
         # On the esp32 port sleep_us busy-waits but runs scheduled callbacks (BLE, pin IRQs)
@@ -124,16 +135,40 @@ class Board:
         self._np[0] = _COLOURS.get(state, _UNKNOWN)
         self._np.write()
 
-    def myo_start(self, mode: int, handler) -> None:
-        raise NotImplementedError(
-            "esp32s3 board: the BLE central for the Myo armband is a later issue; "
-            "no EMG source on this board yet"
-        )
+    def ble(self):
+        import bluetooth
 
-    def telemetry(self, rec: bytes) -> None:
-        # No host link on this board yet (a later issue adds one); records are dropped,
-        # which the interface allows.
-        pass
+        return bluetooth, bluetooth.BLE()
+
+    # USB CDC carries the host link's binary frames only: log lines travel inside them
+    # (LOG_LINE), so console() writes nothing of its own. Ctrl-C (0x03) is a data byte
+    # there; it stays the REPL's break key for _REPL_WINDOW_MS after boot so mpremote can
+    # still stop main.py to flash, and is switched off at the first serial access after.
+
+    def _binary(self) -> None:
+        if not self._raw and time.ticks_diff(time.ticks_ms(), self._boot_ms) > _REPL_WINDOW_MS:
+            micropython.kbd_intr(-1)
+            self._raw = True
+
+    def serial_write(self, data) -> int:
+        self._binary()
+        if not self._raw:
+            return 0  # still in the flashing window: keep the REPL's stream clean
+        return sys.stdout.buffer.write(data) or 0
+
+    def serial_read(self, buf) -> int:
+        self._binary()
+        if not self._raw:
+            return 0
+        n = 0
+        stdin = sys.stdin.buffer
+        while n < len(buf) and self._poll.poll(0):
+            b = stdin.read(1)
+            if not b:
+                break
+            buf[n] = b[0]
+            n += 1
+        return n
 
     def console(self, line: str) -> None:
-        print(line)
+        pass
