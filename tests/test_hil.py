@@ -323,11 +323,13 @@ def test_missing_model_means_button_only_and_no_motion(make_flash, split):
 
 
 @pytest.mark.parametrize("damage", ["flip", "truncate", "truncate-consistent"])
-def test_corrupt_model_refused(make_flash, package, tmp_path, damage, split):
-    bad = tmp_path / "badpkg"
-    bad.mkdir()
-    blob = (package / "model.mpy").read_bytes()
-    manifest = json.loads((package / "manifest.json").read_text())
+def test_corrupt_model_refused(make_flash, package, damage, split):
+    """The package on the device's flash goes bad after it was installed (the installer
+    itself refuses bad packages): the device refuses it at boot and never moves."""
+    flash = make_flash("emg")
+    installed = flash / "package"
+    blob = (installed / "model.mpy").read_bytes()
+    manifest = json.loads((installed / "manifest.json").read_text())
     if damage == "flip":
         blob = blob[:100] + bytes([blob[100] ^ 0xFF]) + blob[101:]
     else:
@@ -336,11 +338,10 @@ def test_corrupt_model_refused(make_flash, package, tmp_path, damage, split):
         import hashlib
         manifest["files"]["model.mpy"] = {"bytes": len(blob),
                                           "sha256": hashlib.sha256(blob).hexdigest()}
-    (bad / "model.mpy").write_bytes(blob)
-    (bad / "manifest.json").write_text(json.dumps(manifest))
+    (installed / "model.mpy").write_bytes(blob)
+    (installed / "manifest.json").write_text(json.dumps(manifest))
     rec = split.test
-    rig = Rig(make_flash("emg", with_package=bad), Plant(PlantParams(), seed=7),
-              Replay(rec.emg, rec.rate_hz, rec.emg_mode))
+    rig = Rig(flash, Plant(PlantParams(), seed=7), Replay(rec.emg, rec.rate_hz, rec.emg_mode))
     res = rig.run(8.0)
     refused = [ln for ln in res.console if "model refused" in ln]
     assert refused, res.console[:10]
