@@ -6,7 +6,12 @@ BUILD   ?= build
 SESSION ?= 12345-1
 PROFILE ?= esp32s3
 
-.PHONY: setup demo test bench lint typecheck clean
+FLASH   ?= $(BUILD)/flash
+PORT    ?=
+PACKAGE ?=
+RUN_S   ?= 20
+
+.PHONY: setup demo test bench lint typecheck clean flash run
 
 setup: $(STAMP)
 
@@ -26,6 +31,18 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m hil.bench --profile $(PROFILE) --build $(BUILD)/bench
 	$(PY) -m hil.bench_link --build $(BUILD)/bench
+	$(PY) -m codegen.bench --build $(BUILD)/bench
+
+# firmware + model package into the emulated flash ($(FLASH)), or onto a board: PORT=/dev/ttyACM0.
+# The package: PACKAGE=dir, else build/demo/package (make demo), else one trained the same way.
+flash: $(STAMP)
+	$(PY) -m host.flash --profile $(PROFILE) --session $(SESSION) --build $(BUILD) \
+		--flash $(FLASH) $(if $(PACKAGE),--package $(PACKAGE)) $(if $(PORT),--port $(PORT))
+
+# boot the emulated flash in the rig, replaying the session's test half for RUN_S seconds
+run: $(STAMP)
+	$(PY) -m host.flash run --profile $(PROFILE) --session $(SESSION) --flash $(FLASH) \
+		--seconds $(RUN_S)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -419,8 +419,26 @@ def _log_envelope_stats(emg: np.ndarray, runs: Sequence[tuple[int, int]]
     return float(np.mean(vs)), float(np.mean(acs))
 
 
-def fit_population(sessions: dict[str, Session]) -> dict[str, float | tuple[float, ...]]:
-    """Measure the generator's population constants from real sessions."""
+def overshoot_gain_factor(overshoot: float, tau_s: float, t0_s: float) -> float:
+    """RMS factor of the onset overshoot over the steady window (1 s .. 4.75 s after the
+    label change, overshoot starting t0_s after it): steady RMS / hold level."""
+    t = np.arange(STEADY_SKIP_START, HOLD_SAMPLES - STEADY_SKIP_END) / S.RAW_RATE_HZ
+    return float(np.sqrt(np.mean((1 + overshoot * np.exp(-(t - t0_s) / tau_s)) ** 2)))
+
+
+def fit_population(
+    sessions: dict[str, Session],
+    simulate: bool = True,
+    overshoot: tuple[float, float, float] | None = None,
+) -> dict[str, float | tuple[float, ...]]:
+    """Measure the generator's population constants from real sessions.
+
+    With ``simulate=False`` the constants that need a simulation of the generator (slow and
+    fast jitter, rest jitter) are skipped and the module's FAST_LOG_SD undoes the
+    correlation dilution. Gains are hold levels: steady-window levels divided by
+    :func:`overshoot_gain_factor` of `overshoot` = (OVERSHOOT, OVERSHOOT_TAU_S, onset s),
+    the module's constants by default.
+    """
     rest_all = np.vstack([s[REST_FILE][0] for s in sessions.values()]).astype(float)
     rest_rms = np.concatenate([channel_rms(s[REST_FILE][0]) for s in sessions.values()])
     p5 = float(np.quantile(rest_rms, 0.05))
@@ -462,11 +480,12 @@ def fit_population(sessions: dict[str, Session]) -> dict[str, float | tuple[floa
     # against a simulation of the carrier scored by the same statistics as the data.
     v_real, a_real = float(np.mean(lvar)), float(np.mean(lac))
     c = np.median(np.array(cbd), axis=0)
-    s_fast2 = float(np.log(k_real / 3.0) / 4.0)
+    s_fast2 = float(np.log(k_real / 3.0) / 4.0) if simulate else S.FAST_LOG_SD**2
     jit_var, tau = 0.01, 0.5
-    taps: tuple[float, float, float] = (1.0, 0.0, 0.0)
-    corr: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 0.0)
-    for _ in range(5):
+    undilute = float(np.exp(s_fast2))
+    taps = _ma2_taps(rho[0] * undilute, rho[1] * undilute)
+    corr = tuple([1.0] + [float(v * undilute) for v in c[1:]])
+    for _ in range(5 if simulate else 0):
         undilute = float(np.exp(s_fast2))
         taps = _ma2_taps(rho[0] * undilute, rho[1] * undilute)
         corr = tuple([1.0] + [float(v * undilute) for v in c[1:]])
@@ -477,9 +496,10 @@ def fit_population(sessions: dict[str, Session]) -> dict[str, float | tuple[floa
         _, _, k_sim = _simulate_holds(taps, corr, float(np.sqrt(s_fast2)),
                                       float(np.sqrt(jit_var)), tau)
         s_fast2 = max(s_fast2 + float(np.log(k_real / k_sim)) / 4.0, 0.0)
-    out["JITTER_LOG_SD"] = float(np.sqrt(jit_var))
-    out["JITTER_TAU_S"] = tau
-    out["FAST_LOG_SD"] = float(np.sqrt(s_fast2))
+    if simulate:
+        out["JITTER_LOG_SD"] = float(np.sqrt(jit_var))
+        out["JITTER_TAU_S"] = tau
+        out["FAST_LOG_SD"] = float(np.sqrt(s_fast2))
     out["CARRIER_CORR_BY_DISTANCE"] = corr
     # between-session spread: taps solved per session (two gesture files each), adjacent
     # correlation per session
@@ -495,12 +515,13 @@ def fit_population(sessions: dict[str, Session]) -> dict[str, float | tuple[floa
                  strict=True)
     rv_real, ra_real = float(np.median(rv)), float(np.median(ra))
     r_var, r_tau = 0.0, 1.0
-    for _ in range(3):
+    for _ in range(3 if simulate else 0):
         v0, _ = _simulate_rest(0.0, r_tau)
         r_var = max(rv_real - v0, 1e-4)
         r_tau = float(-1.0 / np.log(np.clip(ra_real * rv_real / r_var, 1e-3, 0.999)))
-    out["REST_JITTER_LOG_SD"] = float(np.sqrt(r_var))
-    out["REST_JITTER_TAU_S"] = r_tau
+    if simulate:
+        out["REST_JITTER_LOG_SD"] = float(np.sqrt(r_var))
+        out["REST_JITTER_TAU_S"] = r_tau
     out["_acf_real"] = tuple(float(v) for v in rho)
     out["_kurtosis_real"] = k_real
 
@@ -525,10 +546,13 @@ def fit_population(sessions: dict[str, Session]) -> dict[str, float | tuple[floa
         parts.setdefault(participant(nm), []).append(float(c_))
     out["DONNING_ROTATION_SD"] = float(np.sqrt(np.mean([np.var(v, ddof=1)
                                                         for v in parts.values()])))
-    # gains: amplitude at the peak electrode of the fitted (base..1) profile
-    out["OPEN_GAIN_MEDIAN"] = float(np.exp(np.median(lax)))
+    # gains: amplitude at the peak electrode of the fitted (base..1) profile, hold level
+    g, tau_o, t0 = overshoot or (S.OVERSHOOT, S.OVERSHOOT_TAU_S, S.HEALTHY_REACTION_MEDIAN_S)
+    k_os = overshoot_gain_factor(g, tau_o, t0)
+    out["_gain_overshoot_factor"] = k_os
+    out["OPEN_GAIN_MEDIAN"] = float(np.exp(np.median(lax))) / k_os
     out["OPEN_GAIN_LOG_SD"] = float(np.std(lax))
-    out["CLOSE_GAIN_MEDIAN"] = float(np.exp(np.median(laf)))
+    out["CLOSE_GAIN_MEDIAN"] = float(np.exp(np.median(laf))) / k_os
     out["CLOSE_GAIN_LOG_SD"] = float(np.std(laf))
     out["_ext_centres"] = tuple(float(v) for v in cx_w)
     out["_flex_offsets"] = tuple(float(v) for v in off)
@@ -669,8 +693,8 @@ def fit_dynamics(sessions: dict[str, Session], real: Sequence[SessionStats] | No
     p_real = onset_profile(sessions)
     p_gen = onset_profile(synthetic_population(overshoot=0.0))
     ratio = p_real / np.maximum(p_gen, 1e-3)
-    t_on = float(np.median([s.onset_s for s in real]))
-    ok = PROFILE_T_S >= t_on + 0.15
+    t_on = on  # the overshoot starts with the realised onset
+    ok = PROFILE_T_S >= float(np.median([s.onset_s for s in real])) + 0.15
 
     def resid(p: np.ndarray) -> np.ndarray:
         c, g, tau = p
@@ -680,10 +704,6 @@ def fit_dynamics(sessions: dict[str, Session], real: Sequence[SessionStats] | No
                               bounds=([0.5, 0.0, 0.05], [2.0, 3.0, 10.0])).x
     out["OVERSHOOT"] = float(g)
     out["OVERSHOOT_TAU_S"] = float(tau)
-    # the steady window (1 s .. 4.75 s after the label) still holds part of the overshoot:
-    # gains measured there are divided by its RMS factor to give hold levels
-    t = np.arange(1.0, 4.75, 0.005)
-    out["_gain_overshoot_factor"] = float(np.sqrt(np.mean((1 + g * np.exp(-(t - t_on) / tau))**2)))
     # pattern variability between repetitions: real spread less the generator's own
     # estimation noise without it
     r_real = repetition_spread(sessions)
@@ -712,6 +732,12 @@ def fit_dynamics(sessions: dict[str, Session], real: Sequence[SessionStats] | No
 
 
 # ------------------------------------------------------------------------------- main
+
+
+def _num(v: float | tuple[float, ...]) -> float:
+    if isinstance(v, tuple):
+        raise TypeError(f"expected a number, got {v!r}")
+    return float(v)
 
 
 def _fmt(v: object) -> str:
@@ -775,11 +801,10 @@ def comparison_rows(real: Sequence[SessionStats], gen: Sequence[SessionStats]
 def main() -> None:
     sessions = real_sessions()
     real = all_stats(sessions)
-    fit = fit_population(sessions)
     dyn = fit_dynamics(sessions, real)
-    k = float(dyn["_gain_overshoot_factor"])  # type: ignore[arg-type]
-    fit["OPEN_GAIN_MEDIAN"] = float(fit["OPEN_GAIN_MEDIAN"]) / k  # type: ignore[arg-type]
-    fit["CLOSE_GAIN_MEDIAN"] = float(fit["CLOSE_GAIN_MEDIAN"]) / k  # type: ignore[arg-type]
+    os_ = (_num(dyn["OVERSHOOT"]), _num(dyn["OVERSHOOT_TAU_S"]),
+           _num(dyn["HEALTHY_REACTION_MEDIAN_S"]))
+    fit = fit_population(sessions, overshoot=os_)
     fit.update(dyn)
     print("Population constants re-measured from", DATA)
     print("(_names are diagnostics; gains are hold levels, i.e. divided by the overshoot factor)")

@@ -3,39 +3,43 @@
 The generator turns a per-sample intent timeline (:data:`host.datasets.RELAX`, ``OPEN``,
 ``CLOSE``) into what the armband would send, in either EMG mode:
 
-* mode ``0x03`` (raw): ``(n, 8)`` int32 values in -128..127 at 200 Hz;
+* mode ``0x03`` (raw): ``(n, 8)`` int32 values in -128..127 at 200 Hz (int32, as
+  :class:`host.datasets.Recording` holds them; int8 would overflow on ``-x``);
 * mode ``0x01`` (envelope): ``(n, 8)`` uint16 values at 50 Hz.
 
-Signal model (all per channel ``c`` of the ring, per 200 Hz sample ``t``)::
+Signal model, per ring electrode ``c`` and 200 Hz sample ``t``::
 
-    x_c(t) = a_c(t) * m_c(t) * z_c(t) + w_c(t) + DC_OFFSET
-    a_c(t)^2 = floor_c^2 + (A_ext(t) P_ext,c(t))^2 + (A_flex(t) p_flex,c)^2
-               + (A_prox(t) p_prox,c)^2
+    x_c(t) = a_c(t) * m_c(t) * z_c(t) + sigma_w * w_c(t) + DC_OFFSET
+    a_c(t)^2 = (j_rest(t) floor_c)^2 + (A_ext(t) P_ext,c(t))^2
+               + (A_flex(t) P_flex,c(t))^2 + (A_prox(t) p_prox,c)^2
 
-``z`` is unit-variance band-limited noise (white noise through a 3-tap FIR, then mixed
-across channels by the square root of a circulant correlation matrix), ``m`` a fast
-log-normal scale mixture (the super-Gaussian tails of surface EMG), ``w`` white electronic
-noise. Raw mode rounds and clips to the armband's int8; the envelope mode is an
-assumption (see :data:`ENVELOPE_GAIN`). The amplitudes ``A`` come from the subject's
-delayed, low-passed, fatigued and jittered effort:
+``z`` is unit-variance band-limited noise (white noise through the subject's 3-tap FIR,
+then mixed across electrodes by the square root of a circulant correlation matrix), ``m``
+a fast log-normal scale mixture (surface EMG is super-Gaussian), ``w`` white electronic
+noise, ``j_*`` slow log-normal AR(1) jitters. Raw mode rounds and clips to the armband's
+int8; the envelope mode is an assumption (:data:`ENVELOPE_GAIN`). The amplitudes come
+from the subject's effort, which follows each cue after a log-normal reaction delay,
+starts every repetition with a decaying overshoot, bursts in the antagonist when letting
+go, passes a first-order activation filter and fatigues:
 
-* ``A_ext``  = open_gain * (open effort * fatigue + extensor tone); spatial pattern
-  ``P_ext`` blends from ``ext_pattern`` (tendon extended) to ``ext_pattern_retracted``
-  with the tendon state (the paper's reason for Table I);
-* ``A_flex`` = close_gain * (close effort + co-activation * open effort * fatigue
-  + flexor tone + stretch reflex(tendon position, stretch velocity)
-  + synergy * arm lifted);
-* ``A_prox`` = close_gain * lift_gain * arm lifted (elbow-extension / proximal confound).
+* ``A_ext``  = open_gain * (open effort * (1 - depth * F) * j_ext + extensor tone * j_tone);
+  ``P_ext`` blends ``ext_pattern`` (tendon extended) into ``ext_pattern_retracted`` with
+  the tendon state (the paper's reason for Table I), times per-repetition factors;
+* ``A_flex`` = close_gain * (close effort * j_flex + co-activation * open effort
+  * (1 - depth * F) * j_flex + (flexor tone + stretch reflex(tendon position, stretch
+  velocity)) * j_tone + synergy * arm lifted * j_prox);
+* ``A_prox`` = close_gain * lift_gain * arm lifted * j_prox (elbow-extension confound).
 
-What is calibrated and what is not: the population constants in the "calibrated" block
-below (noise, DC, spectral shape, channel correlation, kurtosis, amplitude and pattern
-distributions, amplitude jitter, re-donning rotation) were fitted once to the pooled
-myo-readings recordings by ``python -m hil.calibration`` (which re-measures and prints
-them). Those recordings are of participants without a stroke doing rest / wrist extension
-/ fist; the stroke-specific effects (relaxed tone, co-activation, stretch reflex, tendon
-pattern shift, arm-lift synergy, reaction delay, fatigue) are modelled on top with the
-constants in the "assumed" block and cannot be calibrated from those files. See
-``docs/subjects.md``.
+Calibrated and assumed: the constants in the "calibrated" block (noise, DC, spectral
+shape, channel correlation, tails, amplitude and pattern distributions, jitters,
+per-repetition variability, onset overshoot, release burst, healthy delays, re-donning
+rotation) were fitted once to the pooled myo-readings recordings by
+``python -m hil.calibration``, which re-measures and prints them next to these values.
+Those recordings are of participants without a stroke doing rest / wrist extension /
+fist. The stroke-specific effects (relaxed tone, co-activation, stretch reflex, tendon
+pattern shift, arm-lift synergy and proximal pattern, the stroke reaction delay, fatigue)
+are modelled on top with the constants in the "assumed" block: they cannot be calibrated
+from those files. See ``docs/subjects.md``.
 
 Subjects A to D take age and MAS scores from the paper's demographic table; everything
 else comes from the population distributions with a fixed seed per subject. They were not
@@ -126,30 +130,30 @@ JITTER_TAU_S = 0.47
 # draw at each start): spread of the per-hold log active RMS around the file's mean
 # profile (after removing each hold's common scale), less the estimation noise the
 # generator shows without it.
-REPETITION_LOG_SD = 0.10
+REPETITION_LOG_SD = 0.08
 # Letting go of a fist is an active hand opening: the antagonist group bursts with effort
 # RELEASE_BURST (and symmetrically flexors after a wrist extension), decaying with
 # RELEASE_BURST_TAU_S (assumed). Amplitude fitted so that the RMS of the antagonist-specific
 # electrode 0.2..1 s after the relax label, over its late-rest RMS, matches the real median.
-RELEASE_BURST = 0.25
+RELEASE_BURST = 0.26
 RELEASE_BURST_TAU_S = 0.4
 # Slow common jitter of the rest floor (the dataset's "hibernation" rest has slight hand
 # movements): excess log-envelope variance of the rest files over a steady floor (medians
 # over sessions) and its time constant from the 1 s autocorrelation.
 REST_JITTER_LOG_SD = 0.17
-REST_JITTER_TAU_S = 1.36
+REST_JITTER_TAU_S = 1.38
 # Healthy reaction delay (used by `healthy()` only): the real median onset delay after a
 # label change less the generator's own onset delay with no reaction delay (envelope lag,
 # activation). The myo-readings cues come every 5 s, so this includes anticipation.
 HEALTHY_REACTION_MEDIAN_S = 0.245
 # Relaxing takes longer than starting: the real median release delay (halfway down after a
 # gesture-to-rest label change) less its onset delay, both against the generator's own.
-RELEASE_EXTRA_S = 0.02
+RELEASE_EXTRA_S = 0.03
 # Onset overshoot: effort starts at (1 + OVERSHOOT) x the hold level and decays with
 # OVERSHOOT_TAU_S; fitted to the real median onset profile of the summed envelope divided
 # by the generator's profile without overshoot. The gains above are hold levels.
-OVERSHOOT = 0.93
-OVERSHOOT_TAU_S = 1.26
+OVERSHOOT = 1.01
+OVERSHOOT_TAU_S = 1.28
 # The onset burst recruits a slightly different pattern (fresh log-normal per-electrode
 # factors per repetition, weighted by the burst's share of the effort): from the spread
 # across electrodes of log(RMS 0.4..1.2 s / RMS 3..4.75 s after the label change), real

@@ -71,9 +71,14 @@ def build_image(board: str, out: Path, march: str | None = None) -> Path:
 
 
 def install_emulated(
-    image: Path, flash: Path, package: Path | None = None, config: dict | None = None
+    image: Path, flash: Path, package: Path | None = None, config: dict | None = None,
+    *, verify: bool = True,
 ) -> Path:
-    """Copy an image (and a model package, and config.json) into an emulated flash."""
+    """Copy an image (and a model package, and config.json) into an emulated flash.
+
+    The package goes in atomically and only if it verifies (install_package_emulated);
+    verify=False plants it as it is instead (plant_package), for tests that need a corrupt
+    package on the flash to see the firmware refuse it."""
     flash.mkdir(parents=True, exist_ok=True)
     for item in image.iterdir():
         dst = flash / item.name
@@ -83,7 +88,10 @@ def install_emulated(
         else:
             shutil.copy2(item, dst)
     if package is not None:
-        install_package_emulated(flash, package)
+        if verify:
+            install_package_emulated(flash, package)
+        else:
+            plant_package(flash, package)
     if config is not None:
         (flash / "config.json").write_text(json.dumps(config, indent=1, sort_keys=True))
     return flash
@@ -130,6 +138,16 @@ def install_package_emulated(flash: Path, package: Path,
         return modelpkg.commit(root)  # reads every file back against the manifest
     except modelpkg.ModelError as e:
         raise FlashError(f"package not installed, the previous one stays: {e}") from e
+
+
+def plant_package(flash: Path, package: Path) -> None:
+    """Put a package's files in flash/package as they are, unchecked: a corrupted flash,
+    for tests of the firmware's own refusal. Never the way to install a model."""
+    dst = Path(flash) / modelpkg.PACKAGE_DIR
+    shutil.rmtree(dst, ignore_errors=True)
+    dst.mkdir(parents=True)
+    for name in package_files(package):
+        shutil.copyfile(Path(package) / name, dst / name)
 
 
 # --- a real board over mpremote --------------------------------------------------------

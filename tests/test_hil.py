@@ -370,3 +370,23 @@ def test_heap_over_budget_is_caught(emg_rig):
     rig.heap = "48K"
     with pytest.raises(RigError, match="MemoryError"):
         rig.run(3.0)
+
+
+def test_filtered_mode_0x01_streams_at_50_hz(make_flash, split):
+    """EMG mode 0x01: the central subscribes to 0x0104 only and the device takes the
+    armband's 50 Hz envelopes as they are (here: envelopes made from the recording)."""
+    from core import features
+
+    rec = split.test
+    frames, _ = features.raw_to_frames(rec.emg[:6000].tolist())
+    env = np.clip(np.asarray(frames), 0, 0xFFFF)
+    rig = Rig(make_flash("button", with_package=False, emg_mode=0x01),
+              Plant(PlantParams(), seed=10), Replay(env, 50.0, 0x01))
+    res = rig.run(10.0)
+    assert rig.myo.emg_mode == 0x01
+    assert [c for h, c in rig.myo.chars.items() if c.notify] == [rig.myo.chars[0x22]]
+    tel = res.telemetry
+    t = tel["t_us"] / 1e6
+    assert abs(len(t) / (t[-1] - t[0]) - 50.0) < 1.0
+    assert not any("BAD_PAYLOAD" in ln for ln in res.console)
+    assert np.all(np.diff(tel["frame"]) == 1)

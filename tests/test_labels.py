@@ -13,15 +13,15 @@ from host import labels as lb
 from host import metrics
 from host.session import Session, from_recording
 
-O, C, U = metrics.OPEN, metrics.CLOSE, lb.UNLABELLED
+OP, C, U = metrics.OPEN, metrics.CLOSE, lb.UNLABELLED
 
 # The paper's Table I, row by row (columns open, relax, close), plus the documented
 # mirror row for "extending". Written out here, not derived from the module under test.
 EXPECTED = {
-    "extended": {"open": O, "relax": C, "close": C},
-    "retracting": {"open": O, "relax": U, "close": C},
-    "retracted": {"open": O, "relax": C, "close": C},
-    "extending": {"open": O, "relax": U, "close": C},
+    "extended": {"open": OP, "relax": C, "close": C},
+    "retracting": {"open": OP, "relax": U, "close": C},
+    "retracted": {"open": OP, "relax": C, "close": C},
+    "extending": {"open": OP, "relax": U, "close": C},
 }
 
 
@@ -42,13 +42,13 @@ def test_table_i_walks_every_cell() -> None:
 
 def test_open_is_open_in_every_device_state_and_close_is_close() -> None:
     for d in lb.DEVICE_NAMES:
-        assert lb.TABLE_I[(d, ds.OPEN)] == O
+        assert lb.TABLE_I[(d, ds.OPEN)] == OP
         assert lb.TABLE_I[(d, ds.CLOSE)] == C
 
 
 def test_plain_labelling() -> None:
     ins = np.array([ds.RELAX, ds.OPEN, ds.CLOSE, ds.OPEN])
-    assert lb.plain(ins).tolist() == [C, O, C, O]
+    assert lb.plain(ins).tolist() == [C, OP, C, OP]
 
 
 def test_unknown_codes_are_refused() -> None:
@@ -67,9 +67,9 @@ def test_scheme_follows_the_device_column() -> None:
     assert lb.label(ins, None)[1] == "plain"
     assert lb.label(ins, np.array([lb.NO_DEVICE] * 2))[1] == "plain"
     labs, scheme = lb.label(ins, np.array([lb.RETRACTING, lb.RETRACTING]))
-    assert scheme == "table1" and labs.tolist() == [U, O]
+    assert scheme == "table1" and labs.tolist() == [U, OP]
     # plain may be forced on a device session; Table I may not be forced without one
-    assert lb.label(ins, np.array([lb.RETRACTING] * 2), "plain")[0].tolist() == [C, O]
+    assert lb.label(ins, np.array([lb.RETRACTING] * 2), "plain")[0].tolist() == [C, OP]
     with pytest.raises(ValueError, match="device state on every frame"):
         lb.label(ins, None, "table1")
 
@@ -96,17 +96,17 @@ def test_frames_carry_table_i_labels_and_unlabelled_frames_are_not_scored() -> N
     dev = [d for _, d, n in plan for _ in range(n)]
     fr = ev.session_frames(_session(instr, dev))
     assert fr.scheme == "table1"
-    want = [O if i == ds.OPEN else (U if (i == ds.RELAX and d == lb.RETRACTING) else C)
+    want = [OP if i == ds.OPEN else (U if (i == ds.RELAX and d == lb.RETRACTING) else C)
             for i, d in zip(instr, dev, strict=True)]
     assert fr.labels.tolist() == want
     assert int(np.sum(fr.labels == U)) == 20
     # a command that is wrong on every unlabelled frame costs nothing
-    cmd = np.where(fr.labels == O, O, C).astype(np.int8)
-    cmd[fr.labels == U] = O
+    cmd = np.where(fr.labels == OP, OP, C).astype(np.int8)
+    cmd[fr.labels == U] = OP
     s = ev.score(cmd, fr.labels, fr.t_s)
     assert s["accuracy"] == 1.0 and s["n_unlabelled_frames"] == 20
     assert s["n_frames"] == len(instr) - 20
     # ... but is counted where the frames are labelled
     cmd2 = cmd.copy()
-    cmd2[fr.labels == C] = O
+    cmd2[fr.labels == C] = OP
     assert ev.score(cmd2, fr.labels, fr.t_s)["accuracy"] < 0.5

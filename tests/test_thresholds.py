@@ -22,12 +22,12 @@ from host.evaluate import Refused
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 MYO = DATA / "myo-readings"
-O, C, U = 1, 0, lb.UNLABELLED
+OP, C, U = 1, 0, lb.UNLABELLED
 
 
 def _labels(spec: str, n: int = 50) -> np.ndarray:
     """'c o c o c' -> runs of n frames; 'u' = unlabelled."""
-    code = {"c": C, "o": O, "u": U}
+    code = {"c": C, "o": OP, "u": U}
     return np.concatenate([np.full(n, code[ch], dtype=np.int8) for ch in spec.split()])
 
 
@@ -35,7 +35,7 @@ def _frames(labels: np.ndarray, p_open: np.ndarray | None = None) -> ev.SessionF
     n = len(labels)
     X = np.zeros((n, 8), dtype=np.int64)
     rng = np.random.default_rng(1)
-    base = np.where(labels == O, 900, 100) if p_open is None else p_open
+    base = np.where(labels == OP, 900, 100) if p_open is None else p_open
     X[:, 0] = base + rng.integers(-50, 50, n)
     return ev.SessionFrames(X=X, index=np.arange(n), t_s=np.arange(n) / 50.0, labels=labels,
                             scheme="plain", name="synthetic")
@@ -52,7 +52,7 @@ def test_each_cycle_holds_both_events_and_covers_the_stream() -> None:
     assert all(b[k][1] == b[k + 1][0] for k in range(len(b) - 1))
     for a, z in b:
         seg = lab[a:z]
-        assert seg[0] == C and seg[-1] == C and O in seg  # close -> open -> close
+        assert seg[0] == C and seg[-1] == C and OP in seg  # close -> open -> close
         assert int(np.sum(np.diff(seg.astype(int)) != 0)) == 2
 
 
@@ -133,7 +133,7 @@ def test_cross_validation_avoids_thresholds_that_flicker() -> None:
     spec = " ".join(["c", "o"] * 6 + ["c"])
     lab = _labels(spec, 150)
     rng = np.random.default_rng(3)
-    p = np.where(lab == O, 900, 100) + rng.integers(-60, 60, lab.size)
+    p = np.where(lab == OP, 900, 100) + rng.integers(-60, 60, lab.size)
     for run in range(13):  # 40 ambiguous frames in the middle of every run
         a = run * 150 + 55
         p[a:a + 40] = 500 + rng.integers(-60, 60, 40)
