@@ -196,12 +196,16 @@ def clip_rate(emg: np.ndarray) -> float:
     return float(np.mean((e <= CLIP_LO) | (e >= CLIP_HI)))
 
 
-def transition_delays(emg: np.ndarray, intent: np.ndarray, release: bool = False
-                      ) -> np.ndarray:
+def transition_delays(
+    emg: np.ndarray,
+    intent: np.ndarray,
+    release: bool = False,
+    frames: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
     """Seconds from each rest-to-gesture label change (or gesture-to-rest, `release`)
     until the summed firmware envelope first crosses halfway between the rest level and
-    the hold level."""
-    frames, last = envelope_frames(emg)
+    the hold level. `frames`: the file's :func:`envelope_frames`, if already computed."""
+    frames, last = frames if frames is not None else envelope_frames(emg)
     tot = frames.sum(axis=1)
     out = []
     for a, b, v in segments(intent):
@@ -221,10 +225,6 @@ def transition_delays(emg: np.ndarray, intent: np.ndarray, release: bool = False
         if hit.size:
             out.append((last[hit[0]] - t0) / S.RAW_RATE_HZ)
     return np.asarray(out)
-
-
-def onset_delays(emg: np.ndarray, intent: np.ndarray) -> np.ndarray:
-    return transition_delays(emg, intent)
 
 
 PROFILE_T_S = np.arange(0.5, 4.76, 0.25)  # seconds after the onset label change
@@ -296,8 +296,10 @@ def session_stats(name: str, sess: Session) -> SessionStats:
         return frames[m]
 
     env_g = np.vstack([steady_frames(fo, lo_, o_runs), steady_frames(fc, lc, c_runs)])
-    onsets = np.r_[onset_delays(o_emg, o_int), onset_delays(c_emg, c_int)]
-    releases = np.r_[transition_delays(o_emg, o_int, True), transition_delays(c_emg, c_int, True)]
+    onsets = np.r_[transition_delays(o_emg, o_int, frames=(fo, lo_)),
+                   transition_delays(c_emg, c_int, frames=(fc, lc))]
+    releases = np.r_[transition_delays(o_emg, o_int, True, frames=(fo, lo_)),
+                     transition_delays(c_emg, c_int, True, frames=(fc, lc))]
     return SessionStats(
         name=name,
         rest_rms=channel_rms(rest_emg),

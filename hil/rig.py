@@ -72,7 +72,8 @@ class RunResult:
 
 
 TEL_FIELDS = ["t_us", "frame", "p_open", "p_open2", "command", "mode", "faults", "x", "force",
-              "duty", "rejects", "corrupt", "sent_us"]  # sent_us: when it left the device
+              "duty", "rejects", "corrupt"] + [f"e{i}" for i in range(8)] + ["sent_us"]
+# e0..e7: the frame's features; sent_us: when the record left the device
 TRACE_FIELDS = ["t_us", "x_mm", "hand_mm", "tension_n", "duty", "led"]
 
 

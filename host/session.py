@@ -391,20 +391,22 @@ def read_session(path: str | Path) -> Session:
     mode = int(meta["emg_mode"])
     rate = float(meta["rate_hz"])
 
-    rows: list[list[str]] = []
-    numbers: list[int] = []
     ncol = len(COLUMNS)
-    for j in range(k + 1, len(lines)):
-        s = lines[j].rstrip("\r")
-        if s.startswith("#"):
-            continue  # an annotation inside the data
-        if not s.strip():
-            raise RecordingError(path, j + 1, "blank line inside the data")
-        cells = s.split(",")
-        if len(cells) != ncol:
-            raise RecordingError(path, j + 1, f"expected {ncol} columns, got {len(cells)}")
-        rows.append(cells)
-        numbers.append(j + 1)
+    body = lines[k + 1:]
+    numbers = list(range(k + 2, len(lines) + 1))
+    if "\r" in text:
+        body = [ln.rstrip("\r") for ln in body]
+    if any(ln.startswith("#") for ln in body):  # annotations inside the data
+        keep = [i for i, ln in enumerate(body) if not ln.startswith("#")]
+        body = [body[i] for i in keep]
+        numbers = [numbers[i] for i in keep]
+    rows = [ln.split(",") for ln in body]
+    bad = next((i for i, r in enumerate(rows) if len(r) != ncol), -1)
+    if bad >= 0:
+        if not body[bad].strip():
+            raise RecordingError(path, numbers[bad], "blank line inside the data")
+        raise RecordingError(path, numbers[bad],
+                             f"expected {ncol} columns, got {len(rows[bad])}")
     if not rows:
         raise RecordingError(path, header_line + 1, "no data rows after the column header")
 

@@ -211,6 +211,11 @@ def test_replayed_stream_opens_and_closes_the_hand(emg_rig, split):
         assert end > 0.9 * STROKE if cmd[a] == 1 else end < 0.5, (a, cmd[a], end)
     assert np.mean(cmd == gt) > 0.5  # sanity: commands follow the recording, not noise
     assert res.returncode == 0
+    # the features the device reports are the host's own feature frames, value for value
+    from host import train
+    X = train.frames(split.test).X
+    reported = np.stack([tel[f"e{i}"] for i in range(8)], axis=1).astype(int)
+    assert np.array_equal(reported, X[: len(reported)])
 
 
 def _silence(r: Rig) -> None:

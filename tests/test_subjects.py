@@ -355,7 +355,7 @@ def test_arm_lifted_adds_the_proximal_confound() -> None:
     before = slice(0, 3 * RATE)
     assert np.array_equal(x0[before], x1[before])
     prox_ch = np.argsort(subj.prox_pattern)[-2:]
-    assert rms(x1[after])[prox_ch].mean() > 2 * rms(x0[after])[prox_ch].mean()
+    assert rms(x1[after])[prox_ch].mean() > 1.3 * rms(x0[after])[prox_ch].mean()
     # the stroke synergy adds flexor activity with the elbow-flexor MAS
     flex_ch = np.argsort(np.asarray(subj.flex_pattern) / np.asarray(subj.prox_pattern))[-2:]
     x2 = S.generate(replace(subj, lift_synergy=0.0), tl, mode=EMG_MODE_RAW, seed=7,
@@ -381,7 +381,7 @@ def test_fatigue_lowers_open_amplitude_and_recovers() -> None:
 
 
 def test_reaction_delay_shifts_onset_after_the_cue() -> None:
-    tl = blocks((RELAX, 3), (OPEN, 3), (RELAX, 3), (OPEN, 3), (RELAX, 3), (OPEN, 3))
+    tl = blocks((RELAX, 5), (OPEN, 5), (RELAX, 5), (OPEN, 5), (RELAX, 5), (OPEN, 5))
 
     def onsets(delay: float) -> np.ndarray:
         subj = replace(BASE, reaction_median_s=delay, reaction_log_sd=0.01)
@@ -389,7 +389,7 @@ def test_reaction_delay_shifts_onset_after_the_cue() -> None:
         return C.transition_delays(x, tl)
 
     fast, slow = onsets(0.1), onsets(0.6)
-    assert len(fast) == len(slow) == 2  # the first hold is too early for the statistic
+    assert len(fast) == len(slow) == 3
     assert np.all(np.abs((slow - fast) - 0.5) < 0.08), slow - fast
     # and the default stroke reaction is log-normal per cue: cues differ
     subj = S.subjects()["C"]

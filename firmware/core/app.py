@@ -242,7 +242,7 @@ class App:
         rec = self.tel.pack(
             t, self.frames, p, p2, cmd, self.mode, self.safety.active | self.info,
             self.tendon.x, self.safety.force, self.duty,
-            self.auth.rejected, self.usb.decoder.bad,
+            self.auth.rejected, self.usb.decoder.bad, features,
         )
         self.usb.send(link.TELEMETRY, rec)
         server = self.ble_server

@@ -4,10 +4,11 @@
     u16 p_open2 (2x median)   u8 command     u8 mode     u16 faults
     i16 x (0.01 mm)           i16 force (0.1 N)          i16 duty
     u16 link rejects (unauthenticated + replayed + malformed)  u16 corrupt frames
+    u16 x 8 the frame's features psi_t (what the host records to train on)
 """
 import struct
 
-FORMAT = "<IIHHBBHhhhHH"
+FORMAT = "<IIHHBBHhhhHH8H"
 SIZE = struct.calcsize(FORMAT)
 
 
@@ -16,10 +17,12 @@ class Telemetry:
         self.buf = bytearray(SIZE)
 
     def pack(self, t, frame, p_open, p_open2, command, mode, active, x_mm, force_n, duty,
-             rejects=0, corrupt=0):
+             rejects, corrupt, f):
         struct.pack_into(
             FORMAT, self.buf, 0, t, frame, p_open, p_open2, command, mode, active,
             _i16(x_mm * 100), _i16(force_n * 10), duty, rejects & 0xFFFF, corrupt & 0xFFFF,
+            _u16(f[0]), _u16(f[1]), _u16(f[2]), _u16(f[3]),
+            _u16(f[4]), _u16(f[5]), _u16(f[6]), _u16(f[7]),
         )
         return self.buf
 
@@ -31,3 +34,7 @@ def unpack(rec):
 def _i16(v):
     v = int(v)
     return -32768 if v < -32768 else (32767 if v > 32767 else v)
+
+
+def _u16(v):
+    return 0 if v < 0 else (65535 if v > 65535 else v)
