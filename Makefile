@@ -32,6 +32,7 @@ bench: $(STAMP)
 	$(PY) -m hil.bench --profile $(PROFILE) --build $(BUILD)/bench
 	$(PY) -m hil.bench_link --build $(BUILD)/bench
 	$(PY) -m codegen.bench --build $(BUILD)/bench
+	$(PY) -m host.bench_train --profile $(PROFILE) --build $(BUILD)/bench
 
 # firmware + model package into the emulated flash ($(FLASH)), or onto a board: PORT=/dev/ttyACM0.
 # The package: PACKAGE=dir, else build/demo/package (make demo), else one trained the same way.

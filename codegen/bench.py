@@ -47,7 +47,7 @@ from codegen.mpy import compile_mpy
 
 FIT_HEAP = "192K"
 BIG_HEAP = "32M"
-PASSES = 3
+PASSES = 5
 
 TIME_SCRIPT = """\
 import gc, json, sys, time
@@ -143,7 +143,7 @@ def bench_forest(model, X: np.ndarray, work: Path) -> list[dict[str, Any]]:
     t0 = time.perf_counter()
     compile_mpy(src, mpy)
     mp_row("m2cgen .mpy", m2cgen_loader(mpy), mpy.stat().st_size,
-           f"mpy-cross {time.perf_counter() - t0:.1f} s")
+           f"mpy-cross {time.perf_counter() - t0:.2f} s")
     cf = compact.from_sklearn(model)
     fb = work / "forest.bin"
     fb.write_bytes(compact.to_bytes(cf))

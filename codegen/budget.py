@@ -7,11 +7,16 @@ its cost. It must fit the profile's `model_ram` (firmware/core/profiles.py: what
 leaves beside the application) and the flashed files its `flash`. The unix port is a
 64-bit build, so the RAM figures are an upper bound for the 32-bit ESP32 (pointers and GC
 blocks half the size); flash figures are exact.
+
+    python -m codegen.budget PACKAGE_DIR     # that package against every profile
 """
 
 from __future__ import annotations
 
+import argparse
+import sys
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 from codegen.errors import CodegenError
@@ -125,3 +130,33 @@ def refuse(budgets: list[Budget]) -> CodegenError:
     lines = "\n  ".join(b.why_not() for b in budgets)
     return CodegenError(f"the model does not fit the {budgets[0].profile} profile:\n  {lines}\n"
                         f"({RAM_NOTE}; train fewer or shallower trees)")
+
+
+def package_report(package: Path) -> list[Budget]:
+    """A package's model measured against every profile (the export checks only its own)."""
+    import json
+
+    from codegen.measure import compact_loader, m2cgen_loader
+
+    package = Path(package)
+    manifest = json.loads((package / "manifest.json").read_text())
+    backend = manifest["backend"]
+    entry = {"m2cgen": "model.mpy", "compact": "forest.bin"}[backend]
+    loader = (m2cgen_loader(package / entry) if backend == "m2cgen"
+              else compact_loader(package / entry))
+    return [measure(backend, name, loader, [entry], n_features=manifest["n_features"])
+            for name in sorted(profiles.PROFILES)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="a model package against every board profile")
+    ap.add_argument("package", type=Path)
+    args = ap.parse_args(argv)
+    for b in package_report(args.package):
+        print(b.why_not())
+    print(f"({RAM_NOTE})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -275,6 +275,27 @@ def _try_compact(model: RandomForestClassifier, paths: dict[str, Path], profile:
     return b
 
 
+def m2cgen_proba(model: RandomForestClassifier, X: np.ndarray,
+                 dtype: type = np.float64) -> np.ndarray:
+    """What m2cgen's code computes, in `dtype`: each tree's leaf vector (its literal rounded
+    to dtype, as a single-precision port parses it), summed in tree order, times 1/n."""
+    X = np.asarray(X)
+    acc = np.zeros((len(X), len(model.classes_)), dtype)
+    for est in model.estimators_:
+        leaves = est.tree_.apply(X.astype(np.float32))
+        acc = (acc + est.tree_.value[leaves, 0, :].astype(dtype)).astype(dtype)
+    return (acc * dtype(1.0 / len(model.estimators_))).astype(dtype)
+
+
+def float32_decision_mismatches(model: RandomForestClassifier, backend: str, X: np.ndarray,
+                                cf: compact.CompactForest | None = None) -> int:
+    """Rows whose decision a single-precision port (the ESP32's) makes differently from
+    scikit-learn, with the shipped backend's arithmetic."""
+    P = (compact.predict_proba(cf, X, np.float32) if backend == "compact" and cf is not None
+         else m2cgen_proba(model, X, np.float32))
+    return int(np.sum(model.classes_[np.argmax(P, axis=1)] != model.predict(X)))
+
+
 def verify_on_device(model: RandomForestClassifier, backend: str, path: Path, X: np.ndarray,
                      cf: compact.CompactForest | None = None, heapsize: str = "2M"
                      ) -> dict[str, Any]:
@@ -298,6 +319,11 @@ def verify_on_device(model: RandomForestClassifier, backend: str, path: Path, X:
         raise CodegenError(f"{backend} under MicroPython differs from scikit-learn on "
                            f"{len(X)} rows: max |dp| {err:.3g}, {bad.size} decisions differ "
                            f"(first rows {bad[:5].tolist()})")
+    out["float32_decision_mismatches"] = float32_decision_mismatches(model, backend, X, cf)
+    if out["float32_decision_mismatches"]:
+        raise CodegenError(f"in single precision (ESP32 floats) {backend} decides "
+                           f"{out['float32_decision_mismatches']} of {len(X)} rows otherwise "
+                           "than scikit-learn")
     return out
 
 

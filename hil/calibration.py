@@ -60,8 +60,9 @@ def real_sessions(data: Path = DATA) -> dict[str, Session]:
     out: dict[str, Session] = {}
     for folder in sorted(p for p in data.iterdir() if p.is_dir()):
         recs = load_myo_readings_session(folder)
-        out[folder.name] = {g: (r.emg.astype(np.int32), r.intent.astype(int))
-                            for g, r in recs.items()}
+        out[folder.name] = {
+            g: (r.emg.astype(np.int32), r.intent.astype(int)) for g, r in recs.items()
+        }
     return out
 
 
@@ -78,9 +79,7 @@ def protocol_timeline(gesture: int | None, n: int = FILE_SAMPLES) -> np.ndarray:
     return t
 
 
-def synthetic_session(
-    subject: S.SubjectParams, seed: int, rotation: float = 0.0
-) -> Session:
+def synthetic_session(subject: S.SubjectParams, seed: int, rotation: float = 0.0) -> Session:
     """The myo-readings protocol rendered by the generator (raw mode, 200 Hz)."""
     out: Session = {}
     for k, (f, g) in enumerate(((REST_FILE, None), (OPEN_FILE, OPEN), (CLOSE_FILE, CLOSE))):
@@ -98,7 +97,7 @@ def synthetic_population(
     rng = np.random.default_rng(seed)
     out: dict[str, Session] = {}
     for p in range(n_participants):
-        subj = replace(S.healthy(p), **overrides)
+        subj = replace(S.healthy(p), **overrides)  # type: ignore[arg-type]
         for d in range(n_donnings):
             rot = float(rng.normal(0.0, S.DONNING_ROTATION_SD)) if d else 0.0
             out[f"{subj.id}-{d + 1}"] = synthetic_session(subj, seed=100 * p + d, rotation=rot)
@@ -142,8 +141,9 @@ def channel_rms(x: np.ndarray) -> np.ndarray:
     return np.sqrt(np.mean((x - x.mean(axis=0)) ** 2, axis=0))
 
 
-def autocorr(emg: np.ndarray, runs: Sequence[tuple[int, int]], lags: Sequence[int] = (1, 2)
-             ) -> np.ndarray:
+def autocorr(
+    emg: np.ndarray, runs: Sequence[tuple[int, int]], lags: Sequence[int] = (1, 2)
+) -> np.ndarray:
     """Mean over channels of the lag-k autocorrelation, pooled inside runs (no joins)."""
     num = np.zeros((len(lags), emg.shape[1]))
     den = np.zeros(emg.shape[1])
@@ -156,8 +156,9 @@ def autocorr(emg: np.ndarray, runs: Sequence[tuple[int, int]], lags: Sequence[in
     return (num / den).mean(axis=1)
 
 
-def kurtosis(emg: np.ndarray, runs: Sequence[tuple[int, int]], lo: float = 10.0,
-             hi: float = 40.0) -> float:
+def kurtosis(
+    emg: np.ndarray, runs: Sequence[tuple[int, int]], lo: float = 10.0, hi: float = 40.0
+) -> float:
     """Median kurtosis over (run, channel) pairs whose RMS is in lo..hi counts (above the
     floor, rarely clipped); per run, so amplitude changes between holds do not count."""
     ks = []
@@ -205,8 +206,8 @@ def transition_delays(
     """Seconds from each rest-to-gesture label change (or gesture-to-rest, `release`)
     until the summed firmware envelope first crosses halfway between the rest level and
     the hold level. `frames`: the file's :func:`envelope_frames`, if already computed."""
-    frames, last = frames if frames is not None else envelope_frames(emg)
-    tot = frames.sum(axis=1)
+    env, last = frames if frames is not None else envelope_frames(emg)
+    tot = env.sum(axis=1)
     out = []
     for a, b, v in segments(intent):
         if v == RELAX or a < 600 or b - a < 800 or (release and b + 400 > len(intent)):
@@ -288,18 +289,23 @@ def session_stats(name: str, sess: Session) -> SessionStats:
     fr, _ = envelope_frames(rest_emg)
     env_corr = corr_matrix(np.vstack([fo, fc]))
 
-    def steady_frames(frames: np.ndarray, last: np.ndarray, runs: list[tuple[int, int]]
-                      ) -> np.ndarray:
+    def steady_frames(
+        frames: np.ndarray, last: np.ndarray, runs: list[tuple[int, int]]
+    ) -> np.ndarray:
         m = np.zeros(len(last), dtype=bool)
         for a, b in runs:
             m |= (last >= a + S.ENVELOPE_WINDOW) & (last < b)
         return frames[m]
 
     env_g = np.vstack([steady_frames(fo, lo_, o_runs), steady_frames(fc, lc, c_runs)])
-    onsets = np.r_[transition_delays(o_emg, o_int, frames=(fo, lo_)),
-                   transition_delays(c_emg, c_int, frames=(fc, lc))]
-    releases = np.r_[transition_delays(o_emg, o_int, True, frames=(fo, lo_)),
-                     transition_delays(c_emg, c_int, True, frames=(fc, lc))]
+    onsets = np.r_[
+        transition_delays(o_emg, o_int, frames=(fo, lo_)),
+        transition_delays(c_emg, c_int, frames=(fc, lc)),
+    ]
+    releases = np.r_[
+        transition_delays(o_emg, o_int, True, frames=(fo, lo_)),
+        transition_delays(c_emg, c_int, True, frames=(fc, lc)),
+    ]
     return SessionStats(
         name=name,
         rest_rms=channel_rms(rest_emg),
@@ -307,8 +313,10 @@ def session_stats(name: str, sess: Session) -> SessionStats:
         close_rms=channel_rms(_take(c_emg, c_runs)),
         acf_gesture=acf_g,
         acf_rest=acf_r,
-        kurtosis=kurtosis(np.vstack([o_emg, c_emg]),
-                          o_runs + [(a + len(o_emg), b + len(o_emg)) for a, b in c_runs]),
+        kurtosis=kurtosis(
+            np.vstack([o_emg, c_emg]),
+            o_runs + [(a + len(o_emg), b + len(o_emg)) for a, b in c_runs],
+        ),
         raw_corr=raw_corr,
         env_corr=env_corr,
         clip_open=clip_rate(o_emg),
@@ -357,10 +365,12 @@ def between_participant_distances(stats: Sequence[SessionStats], field: str) -> 
     return np.asarray(out)
 
 
-def cross_distances(gen: Sequence[SessionStats], real: Sequence[SessionStats], field: str
-                    ) -> np.ndarray:
-    return np.asarray([corr_distance(getattr(g, field), getattr(r, field))
-                       for g in gen for r in real])
+def cross_distances(
+    gen: Sequence[SessionStats], real: Sequence[SessionStats], field: str
+) -> np.ndarray:
+    return np.asarray(
+        [corr_distance(getattr(g, field), getattr(r, field)) for g in gen for r in real]
+    )
 
 
 # ------------------------------------------------------------------------------- fit
@@ -379,8 +389,7 @@ def _profile_fit(vs: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray, 
     def resid(p: np.ndarray) -> np.ndarray:
         kappa, base = np.exp(p[0]), 1 / (1 + np.exp(-p[1]))
         cen, la = p[2 : 2 + r], p[2 + r :]
-        model = np.array([np.log(S.angular_pattern(cen[i], kappa, base)) + la[i]
-                          for i in range(r)])
+        model = np.array([np.log(S.angular_pattern(cen[i], kappa, base)) + la[i] for i in range(r)])
         return (lv - model).ravel()
 
     p0 = np.r_[np.log(1.5), -2.0, c0, lv.max(axis=1)]
@@ -403,21 +412,21 @@ def _ma2_taps(rho1: float, rho2: float) -> tuple[float, float, float]:
     return 1.0, float(sol.x[0]), float(sol.x[1])
 
 
-def _log_envelope_stats(emg: np.ndarray, runs: Sequence[tuple[int, int]]
-                        ) -> tuple[float, float]:
+def _log_envelope_stats(emg: np.ndarray, runs: Sequence[tuple[int, int]]) -> tuple[float, float]:
     """Variance of the log 40-sample envelope of the 4 strongest channels in each steady
     run, and its autocorrelation at 0.5 s (25 frames); means over runs."""
     vs, acs = [], []
     for a, b in runs:
         x = np.abs(emg[a:b].astype(float) - emg[a:b].mean(axis=0))
         c = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
-        env = (c[S.ENVELOPE_WINDOW:] - c[: -S.ENVELOPE_WINDOW])[::S.DECIMATION]
+        env = (c[S.ENVELOPE_WINDOW :] - c[: -S.ENVELOPE_WINDOW])[:: S.DECIMATION]
         top = np.argsort(-env.mean(axis=0))[:4]
         le = np.log(np.maximum(env[:, top], 1.0))
         le -= le.mean(axis=0)
         vs.append(float(np.mean(le**2)))
-        acs.append(float(np.mean([np.corrcoef(le[:-25, j], le[25:, j])[0, 1]
-                                  for j in range(le.shape[1])])))
+        acs.append(
+            float(np.mean([np.corrcoef(le[:-25, j], le[25:, j])[0, 1] for j in range(le.shape[1])]))
+        )
     return float(np.mean(vs)), float(np.mean(acs))
 
 
@@ -495,8 +504,9 @@ def fit_population(
         jit_var = max(v_real - v0, 1e-4)
         ratio = float(np.clip(a_real * v_real / jit_var, 1e-3, 0.999))
         tau = float(-0.5 / np.log(ratio))
-        _, _, k_sim = _simulate_holds(taps, corr, float(np.sqrt(s_fast2)),
-                                      float(np.sqrt(jit_var)), tau)
+        _, _, k_sim = _simulate_holds(
+            taps, corr, float(np.sqrt(s_fast2)), float(np.sqrt(jit_var)), tau
+        )
         s_fast2 = max(s_fast2 + float(np.log(k_real / k_sim)) / 4.0, 0.0)
     if simulate:
         out["JITTER_LOG_SD"] = float(np.sqrt(jit_var))
@@ -513,8 +523,9 @@ def fit_population(
     out["CARRIER_CORR_LOG_SD"] = float(np.std(np.log(np.array(cbd)[:, 1])))
     out["_taps_of_pooled_acf"] = taps
     # rest-floor jitter
-    rv, ra = zip(*(_rest_log_envelope_stats(sess[REST_FILE][0]) for sess in sessions.values()),
-                 strict=True)
+    rv, ra = zip(
+        *(_rest_log_envelope_stats(sess[REST_FILE][0]) for sess in sessions.values()), strict=True
+    )
     rv_real, ra_real = float(np.median(rv)), float(np.median(ra))
     r_var, r_tau = 0.0, 1.0
     for _ in range(3 if simulate else 0):
@@ -535,8 +546,7 @@ def fit_population(
     out["FLEX_KAPPA"], out["FLEX_BASE"] = kf, bf
     # residual spread where the active amplitude is well above the floor (weak electrodes'
     # floor-subtracted estimates are noise)
-    res = np.concatenate([sdx[np.array(reliable[OPEN_FILE])],
-                          sdf[np.array(reliable[CLOSE_FILE])]])
+    res = np.concatenate([sdx[np.array(reliable[OPEN_FILE])], sdf[np.array(reliable[CLOSE_FILE])]])
     out["PATTERN_LOG_SD"] = float(np.std(res))
     off = _wrap(cf - cx)
     out["FLEX_OFFSET"] = float(np.mean(off))
@@ -546,11 +556,12 @@ def fit_population(
     parts: dict[str, list[float]] = {}
     for nm, c_ in zip(names, cx_w, strict=True):
         parts.setdefault(participant(nm), []).append(float(c_))
-    out["DONNING_ROTATION_SD"] = float(np.sqrt(np.mean([np.var(v, ddof=1)
-                                                        for v in parts.values()])))
+    out["DONNING_ROTATION_SD"] = float(
+        np.sqrt(np.mean([np.var(v, ddof=1) for v in parts.values()]))
+    )
     # gains: amplitude at the peak electrode of the fitted (base..1) profile, hold level
-    g, tau_o, t0 = overshoot or (S.OVERSHOOT, S.OVERSHOOT_TAU_S, S.HEALTHY_REACTION_MEDIAN_S)
-    k_os = overshoot_gain_factor(g, tau_o, t0)
+    os_g, os_tau, os_t0 = overshoot or (S.OVERSHOOT, S.OVERSHOOT_TAU_S, S.HEALTHY_REACTION_MEDIAN_S)
+    k_os = overshoot_gain_factor(os_g, os_tau, os_t0)
     out["_gain_overshoot_factor"] = k_os
     out["OPEN_GAIN_MEDIAN"] = float(np.exp(np.median(lax))) / k_os
     out["OPEN_GAIN_LOG_SD"] = float(np.std(lax))
@@ -562,8 +573,14 @@ def fit_population(
 
 
 def _simulate_holds(
-    taps: Sequence[float], corr: Sequence[float], fast_sd: float, jit_sd: float,
-    jit_tau: float, amp: float = 25.0, n_runs: int = 80, run_len: int = 750,
+    taps: Sequence[float],
+    corr: Sequence[float],
+    fast_sd: float,
+    jit_sd: float,
+    jit_tau: float,
+    amp: float = 25.0,
+    n_runs: int = 80,
+    run_len: int = 750,
 ) -> tuple[float, float, float]:
     """Log-envelope variance, its 0.5 s autocorrelation and the kurtosis of simulated
     steady holds: the generator's carrier at a constant amplitude with a common slow
@@ -665,8 +682,10 @@ def release_burst_ratio(sessions: dict[str, Session]) -> float:
     / RMS(2..4.75 s) on the electrode most specific to the other gesture of the session."""
     out = []
     for sess in sessions.values():
-        prof = {f: channel_rms(_take(sess[f][0], steady_runs(sess[f][1])))
-                for f in (OPEN_FILE, CLOSE_FILE)}
+        prof = {
+            f: channel_rms(_take(sess[f][0], steady_runs(sess[f][1])))
+            for f in (OPEN_FILE, CLOSE_FILE)
+        }
         for f, other in ((OPEN_FILE, CLOSE_FILE), (CLOSE_FILE, OPEN_FILE)):
             c = int(np.argmax(prof[other] / prof[f]))
             emg, intent = sess[f]
@@ -679,8 +698,9 @@ def release_burst_ratio(sessions: dict[str, Session]) -> float:
     return float(np.median(out))
 
 
-def fit_dynamics(sessions: dict[str, Session], real: Sequence[SessionStats] | None = None
-                 ) -> dict[str, float | tuple[float, ...]]:
+def fit_dynamics(
+    sessions: dict[str, Session], real: Sequence[SessionStats] | None = None
+) -> dict[str, float | tuple[float, ...]]:
     """Healthy reaction and release delays, onset overshoot and the gain correction, by
     comparing the real sessions with generated ones that lack the effect."""
     real = list(real) if real is not None else all_stats(sessions)
@@ -702,8 +722,9 @@ def fit_dynamics(sessions: dict[str, Session], real: Sequence[SessionStats] | No
         c, g, tau = p
         return ratio[ok] - c * (1 + g * np.exp(-(PROFILE_T_S[ok] - t_on) / tau))
 
-    c, g, tau = least_squares(resid, np.array([1.0, 0.5, 1.0]),
-                              bounds=([0.5, 0.0, 0.05], [2.0, 3.0, 10.0])).x
+    c, g, tau = least_squares(
+        resid, np.array([1.0, 0.5, 1.0]), bounds=([0.5, 0.0, 0.05], [2.0, 3.0, 10.0])
+    ).x
     out["OVERSHOOT"] = float(g)
     out["OVERSHOOT_TAU_S"] = float(tau)
     # pattern variability between repetitions: real spread less the generator's own
@@ -750,8 +771,9 @@ def _fmt(v: object) -> str:
     return str(v)
 
 
-def comparison_rows(real: Sequence[SessionStats], gen: Sequence[SessionStats]
-                    ) -> list[tuple[str, str, str]]:
+def comparison_rows(
+    real: Sequence[SessionStats], gen: Sequence[SessionStats]
+) -> list[tuple[str, str, str]]:
     """(statistic, real, generated) rows of the calibration table."""
 
     def q(stats: Sequence[SessionStats], f: str) -> str:
@@ -765,38 +787,81 @@ def comparison_rows(real: Sequence[SessionStats], gen: Sequence[SessionStats]
         ("rest RMS q10/50/90", q(real, "rest_rms"), q(gen, "rest_rms")),
         ("open RMS q10/50/90", q(real, "open_rms"), q(gen, "open_rms")),
         ("close RMS q10/50/90", q(real, "close_rms"), q(gen, "close_rms")),
-        ("gesture/rest ratio", rng_((s.ratio for s in real), "{:.2f}"),
-         rng_((s.ratio for s in gen), "{:.2f}")),
-        ("acf lag 1 (gesture)", rng_(s.acf_gesture[0] for s in real),
-         rng_(s.acf_gesture[0] for s in gen)),
-        ("acf lag 2 (gesture)", rng_(s.acf_gesture[1] for s in real),
-         rng_(s.acf_gesture[1] for s in gen)),
+        (
+            "gesture/rest ratio",
+            rng_((s.ratio for s in real), "{:.2f}"),
+            rng_((s.ratio for s in gen), "{:.2f}"),
+        ),
+        (
+            "acf lag 1 (gesture)",
+            rng_(s.acf_gesture[0] for s in real),
+            rng_(s.acf_gesture[0] for s in gen),
+        ),
+        (
+            "acf lag 2 (gesture)",
+            rng_(s.acf_gesture[1] for s in real),
+            rng_(s.acf_gesture[1] for s in gen),
+        ),
         ("acf lag 1 (rest)", rng_(s.acf_rest[0] for s in real), rng_(s.acf_rest[0] for s in gen)),
-        ("kurtosis (gesture)", rng_((s.kurtosis for s in real), "{:.2f}"),
-         rng_((s.kurtosis for s in gen), "{:.2f}")),
-        ("raw corr, adjacent", rng_(corr_by_distance(s.raw_corr)[1] for s in real),
-         rng_(corr_by_distance(s.raw_corr)[1] for s in gen)),
-        ("env corr, mean off-diag", rng_(s.env_corr[~np.eye(8, dtype=bool)].mean() for s in real),
-         rng_(s.env_corr[~np.eye(8, dtype=bool)].mean() for s in gen)),
-        ("clip rate open", rng_((s.clip_open for s in real), "{:.4f}"),
-         rng_((s.clip_open for s in gen), "{:.4f}")),
-        ("clip rate close", rng_((s.clip_close for s in real), "{:.4f}"),
-         rng_((s.clip_close for s in gen), "{:.4f}")),
-        ("env rest q50", rng_((s.env_rest[1] for s in real), "{:.0f}"),
-         rng_((s.env_rest[1] for s in gen), "{:.0f}")),
-        ("env gesture q50", rng_((s.env_gesture[1] for s in real), "{:.0f}"),
-         rng_((s.env_gesture[1] for s in gen), "{:.0f}")),
-        ("env gesture q90", rng_((s.env_gesture[2] for s in real), "{:.0f}"),
-         rng_((s.env_gesture[2] for s in gen), "{:.0f}")),
-        ("onset delay s", rng_((s.onset_s for s in real), "{:.2f}"),
-         rng_((s.onset_s for s in gen), "{:.2f}")),
-        ("release delay s", rng_((s.release_s for s in real), "{:.2f}"),
-         rng_((s.release_s for s in gen), "{:.2f}")),
+        (
+            "kurtosis (gesture)",
+            rng_((s.kurtosis for s in real), "{:.2f}"),
+            rng_((s.kurtosis for s in gen), "{:.2f}"),
+        ),
+        (
+            "raw corr, adjacent",
+            rng_(corr_by_distance(s.raw_corr)[1] for s in real),
+            rng_(corr_by_distance(s.raw_corr)[1] for s in gen),
+        ),
+        (
+            "env corr, mean off-diag",
+            rng_(s.env_corr[~np.eye(8, dtype=bool)].mean() for s in real),
+            rng_(s.env_corr[~np.eye(8, dtype=bool)].mean() for s in gen),
+        ),
+        (
+            "clip rate open",
+            rng_((s.clip_open for s in real), "{:.4f}"),
+            rng_((s.clip_open for s in gen), "{:.4f}"),
+        ),
+        (
+            "clip rate close",
+            rng_((s.clip_close for s in real), "{:.4f}"),
+            rng_((s.clip_close for s in gen), "{:.4f}"),
+        ),
+        (
+            "env rest q50",
+            rng_((s.env_rest[1] for s in real), "{:.0f}"),
+            rng_((s.env_rest[1] for s in gen), "{:.0f}"),
+        ),
+        (
+            "env gesture q50",
+            rng_((s.env_gesture[1] for s in real), "{:.0f}"),
+            rng_((s.env_gesture[1] for s in gen), "{:.0f}"),
+        ),
+        (
+            "env gesture q90",
+            rng_((s.env_gesture[2] for s in real), "{:.0f}"),
+            rng_((s.env_gesture[2] for s in gen), "{:.0f}"),
+        ),
+        (
+            "onset delay s",
+            rng_((s.onset_s for s in real), "{:.2f}"),
+            rng_((s.onset_s for s in gen), "{:.2f}"),
+        ),
+        (
+            "release delay s",
+            rng_((s.release_s for s in real), "{:.2f}"),
+            rng_((s.release_s for s in gen), "{:.2f}"),
+        ),
     ]
     for field in ("raw_corr", "env_corr"):
-        rows.append((f"{field} dist (between participants / gen-real)",
-                     rng_(between_participant_distances(real, field), "{:.2f}"),
-                     rng_(cross_distances(gen, real, field), "{:.2f}")))
+        rows.append(
+            (
+                f"{field} dist (between participants / gen-real)",
+                rng_(between_participant_distances(real, field), "{:.2f}"),
+                rng_(cross_distances(gen, real, field), "{:.2f}"),
+            )
+        )
     return rows
 
 
@@ -804,8 +869,11 @@ def main() -> None:
     sessions = real_sessions()
     real = all_stats(sessions)
     dyn = fit_dynamics(sessions, real)
-    os_ = (_num(dyn["OVERSHOOT"]), _num(dyn["OVERSHOOT_TAU_S"]),
-           _num(dyn["HEALTHY_REACTION_MEDIAN_S"]))
+    os_ = (
+        _num(dyn["OVERSHOOT"]),
+        _num(dyn["OVERSHOOT_TAU_S"]),
+        _num(dyn["HEALTHY_REACTION_MEDIAN_S"]),
+    )
     fit = fit_population(sessions, overshoot=os_)
     fit.update(dyn)
     print("Population constants re-measured from", DATA)
@@ -815,19 +883,24 @@ def main() -> None:
         cur = getattr(S, name, None)
         print(f"{name:28s} {_fmt(v):>34s} {_fmt(cur) if cur is not None else '':>34s}")
     gen = all_stats(synthetic_population())
-    stroke = [session_stats(sid, synthetic_session(subj, seed=7))
-              for sid, subj in S.subjects().items()]
+    stroke = [
+        session_stats(sid, synthetic_session(subj, seed=7)) for sid, subj in S.subjects().items()
+    ]
     print("\nStatistics: median [min..max] over sessions (RMS: pooled channel quantiles)")
     print(f"{'statistic':48s} {'real (12 sessions)':>28s} {'healthy generator (12)':>28s}")
     for name, r, g in comparison_rows(real, gen):
         print(f"{name:48s} {r:>28s} {g:>28s}")
     print("\nPaper subjects (stroke effects on top; not expected to match healthy data)")
-    print(f"{'subject':8s} {'rest RMS q50':>12s} {'open q50':>9s} {'close q50':>9s} "
-          f"{'ratio':>6s} {'acf1':>6s} {'clip':>7s}")
+    print(
+        f"{'subject':8s} {'rest RMS q50':>12s} {'open q50':>9s} {'close q50':>9s} "
+        f"{'ratio':>6s} {'acf1':>6s} {'clip':>7s}"
+    )
     for s in stroke:
-        print(f"{s.name:8s} {np.median(s.rest_rms):12.1f} {np.median(s.open_rms):9.1f} "
-              f"{np.median(s.close_rms):9.1f} {s.ratio:6.2f} {s.acf_gesture[0]:6.3f} "
-              f"{(s.clip_open + s.clip_close) / 2:7.4f}")
+        print(
+            f"{s.name:8s} {np.median(s.rest_rms):12.1f} {np.median(s.open_rms):9.1f} "
+            f"{np.median(s.close_rms):9.1f} {s.ratio:6.2f} {s.acf_gesture[0]:6.3f} "
+            f"{(s.clip_open + s.clip_close) / 2:7.4f}"
+        )
 
 
 if __name__ == "__main__":

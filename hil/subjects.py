@@ -81,8 +81,9 @@ WHITE_RMS = 1.24
 # median and log-sd; the EMG-like part of the floor is what exceeds the white noise.
 REST_RMS_MEDIAN = 2.51
 REST_RMS_LOG_SD = 0.63
-# Fast scale mixture (per channel and sample, log-normal sd): from the steady-gesture
-# kurtosis (median 4.10 over channels with 10..40 counts RMS) less the slow jitter part.
+# Fast scale mixture (per channel and sample, log-normal sd): matches the steady-gesture
+# kurtosis (median 4.10 over holds x channels with 10..40 counts RMS) in a simulation of
+# the carrier with the slow jitter below (fixed point).
 FAST_LOG_SD = 0.26
 # 3-tap FIR of the carrier, solved per session so that, after the scale mixture's
 # dilution, its lag-1/lag-2 autocorrelations equal the session's steady-gesture values
@@ -401,8 +402,14 @@ def subjects() -> dict[str, SubjectParams]:
 def healthy(seed: int, id: str | None = None) -> SubjectParams:
     """A reference subject with all MAS scores 0 and the healthy reaction delay: what the
     calibration compares with the real (healthy) recordings."""
-    return make_subject(id or f"H{seed}", 30, (0, 0, 0), (0, 0, 0), 1000 + int(seed),
-                        reaction_median_s=HEALTHY_REACTION_MEDIAN_S)
+    return make_subject(
+        id or f"H{seed}",
+        30,
+        (0, 0, 0),
+        (0, 0, 0),
+        1000 + int(seed),
+        reaction_median_s=HEALTHY_REACTION_MEDIAN_S,
+    )
 
 
 # ------------------------------------------------------------------------ generator
@@ -529,9 +536,7 @@ class SubjectStream:
 
     # -- internals ----------------------------------------------------------------------
 
-    def _realise(
-        self, cue: np.ndarray, preroll: bool
-    ) -> tuple[np.ndarray, list[np.ndarray]]:
+    def _realise(self, cue: np.ndarray, preroll: bool) -> tuple[np.ndarray, list[np.ndarray]]:
         """Realised intent per raw sample (each cue change takes effect after a reaction
         delay) and per-sample (n, 8) pattern factors: repetition and onset-burst factors of
         the extensor and flexor groups (fresh draws each time an open or a close starts,
@@ -645,11 +650,18 @@ class SubjectStream:
         # slow jitter per muscle group and of the rest floor: unit AR(1) u, j = exp(sd u -
         # sd^2) so that E[j^2] = 1
         logj = np.empty((n, 5))
-        for a, b, tau, sd in ((0, 4, JITTER_TAU_S, JITTER_LOG_SD),
-                              (4, 5, REST_JITTER_TAU_S, REST_JITTER_LOG_SD)):
+        for a, b, tau, sd in (
+            (0, 4, JITTER_TAU_S, JITTER_LOG_SD),
+            (4, 5, REST_JITTER_TAU_S, REST_JITTER_LOG_SD),
+        ):
             phi = float(np.exp(-dt / tau))
-            u, _ = lfilter([np.sqrt(1.0 - phi * phi)], [1.0, -phi], innov[:, a:b], axis=0,
-                           zi=(phi * self._jit[a:b])[None, :])
+            u, _ = lfilter(
+                [np.sqrt(1.0 - phi * phi)],
+                [1.0, -phi],
+                innov[:, a:b],
+                axis=0,
+                zi=(phi * self._jit[a:b])[None, :],
+            )
             if n:
                 self._jit[a:b] = u[-1]
             logj[:, a:b] = sd * u - sd * sd

@@ -473,7 +473,12 @@ def cmd_example(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"{src}: not a myo-readings session folder (0.txt, 2.txt, 7.txt)")
     s = se.protocol_session(src, repeats=args.repeats, seed=args.seed)
     out = Path(args.out)
-    se.write_session(out, s, overwrite=args.force)
+    try:
+        se.write_session(out, s, overwrite=args.force)
+    except FileExistsError:
+        raise OutputError(f"{out}: already exists (use --force to replace it)") from None
+    except OSError as e:
+        raise OutputError(f"{out}: cannot write: {e}") from None
     _say(f"wrote {out}: {_describe(s)} (synthetic: real EMG, simulated device)")
     return EXIT_OK
 

@@ -56,9 +56,9 @@ def trace_figure(path: Path, *, t_s: np.ndarray, labels: np.ndarray, command: np
     top.plot(t_s, np.asarray(p_open2) / (2 * Q), "-", color="tab:orange", lw=1.0,
              label="filtered p_open")
     if l_open is not None:
-        top.axhline(l_open / Q, color="tab:orange", ls="--", lw=0.6)
+        top.axhline(l_open / Q, color="tab:orange", ls="--", lw=0.6, label="L_O")
     if l_close is not None:
-        top.axhline(1 - l_close / Q, color="tab:gray", ls="--", lw=0.6)
+        top.axhline(1 - l_close / Q, color="tab:gray", ls="--", lw=0.6, label="1 - L_C")
     for ev in events:
         ok = bool(ev.get("correct"))
         top.plot(ev["t_s"], 1.08, "v" if ok else "x", color="tab:green" if ok else "black",
@@ -66,7 +66,7 @@ def trace_figure(path: Path, *, t_s: np.ndarray, labels: np.ndarray, command: np
     top.set_ylim(-0.08, 1.15)
     top.set_yticks([0, 0.5, 1])
     top.set_ylabel("1 = open")
-    top.legend(loc="upper right", fontsize=8, ncol=3)
+    top.legend(loc="upper right", fontsize=7, ncol=5)
     if title:
         top.set_title(title, fontsize=10)
 

@@ -277,6 +277,7 @@ def write_session(path: str | Path, session: Session, *, overwrite: bool = False
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path}: already exists")
     text = dumps(session)
+    path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=SUFFIX, dir=path.parent)
     try:
         with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:

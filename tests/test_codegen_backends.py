@@ -13,8 +13,16 @@ from sklearn.ensemble import RandomForestClassifier
 
 from codegen import budget, c_backend, compact
 from codegen.errors import CodegenError
-from codegen.export import data_hash, export_forest, verify_on_device
-from codegen.measure import compact_loader, measure_ram, predict
+from codegen.export import (
+    data_hash,
+    export_forest,
+    float32_decision_mismatches,
+    generate_source,
+    m2cgen_proba,
+    verify_on_device,
+)
+from codegen.measure import compact_loader, m2cgen_loader, measure_ram, predict
+from codegen.mpy import compile_mpy
 from core import profiles
 from hil import demo
 from host import train
@@ -126,6 +134,9 @@ def test_each_profile_ships_what_fits(demo_model, tmp_path: Path) -> None:
     assert arrays < b["ram_bytes"] < arrays + 8 * 1024
     assert b["alloc_per_call"] <= 64
     assert s3.manifest["budget"]["alloc_per_call"] > 1000  # m2cgen builds lists per tree
+    report = {r.profile: r for r in budget.package_report(s3.dir)}
+    assert report["esp32s3"].fits and not report["esp32"].fits
+    assert report["esp32"].ram_bytes == s3.manifest["budget"]["ram_bytes"]
 
 
 def test_forced_backend_that_does_not_fit_is_refused_with_numbers(demo_model, tmp_path) -> None:
@@ -199,3 +210,17 @@ def test_export_refuses_a_spec_the_device_would_refuse(demo_model, tmp_path, ext
                                                         match) -> None:
     with pytest.raises(CodegenError, match=match):
         export_forest(demo_model, tmp_path, model_id="x", extra_manifest=extra)
+
+
+def test_m2cgen_arithmetic_model_and_single_precision(model, frames, tmp_path: Path) -> None:
+    """The emulation of m2cgen's sums is what MicroPython's double build computes, and in
+    single precision (the ESP32's floats) no decision moves, for either backend."""
+    src = tmp_path / "model.py"
+    src.write_text(generate_source(model))
+    compile_mpy(src, tmp_path / "model.mpy")
+    rows = frames[::5]
+    P = predict(m2cgen_loader(tmp_path / "model.mpy"), rows, FRAMES_HEAP)
+    np.testing.assert_array_equal(P, m2cgen_proba(model, rows))
+    assert float32_decision_mismatches(model, "m2cgen", frames) == 0
+    assert float32_decision_mismatches(model, "compact", frames,
+                                       compact.from_sklearn(model)) == 0

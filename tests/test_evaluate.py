@@ -61,6 +61,9 @@ def test_offline_commands_equal_hil_frame_for_frame(trained, split, image, tmp_p
     assert tel["command"].astype(int).tolist() == e.run.command.tolist()
     assert tel["p_open"].astype(int).tolist() == e.run.p_open.tolist()
     assert tel["p_open2"].astype(int).tolist() == e.run.p_open2.tolist()
+    if "e0" in tel.dtype.names:  # the device's own feature vectors, where telemetry has them
+        dev_X = np.column_stack([tel[f"e{i}"] for i in range(8)]).astype(np.int64)
+        assert dev_X.tolist() == e.frames.X.tolist()
     assert int(np.sum(np.diff(e.run.command) != 0)) >= 4  # the stream really moves it
     # and the HIL commands scored on the session's labels give the same metrics
     hil = ev.score(tel["command"].astype(np.int8), e.frames.labels, e.frames.t_s)

@@ -50,8 +50,9 @@ def blocks(*parts: tuple[int, float]) -> np.ndarray:
     return np.concatenate([np.full(int(round(sec * RATE)), v) for v, sec in parts])
 
 
-def twin(subject: S.SubjectParams, flex: int, ext: int = 0, finger: int | None = None
-         ) -> S.SubjectParams:
+def twin(
+    subject: S.SubjectParams, flex: int, ext: int = 0, finger: int | None = None
+) -> S.SubjectParams:
     """Same seed (same patterns, gains, floor), different MAS scores."""
     fl = (flex, flex, flex if finger is None else finger)
     return S.make_subject("T", subject.age, (ext, ext, ext), fl, subject.seed)
@@ -108,15 +109,16 @@ def test_autocorrelation_matches_real(
     ra = np.array([s.acf_gesture for s in real])
     ga = np.array([s.acf_gesture for s in gen])
     assert np.all(np.abs(np.median(ga, axis=0) - np.median(ra, axis=0)) <= 0.03), (
-        np.median(ga, axis=0), np.median(ra, axis=0))
+        np.median(ga, axis=0),
+        np.median(ra, axis=0),
+    )
     assert np.all(ga >= ra.min(axis=0)) and np.all(ga <= ra.max(axis=0))
     rest_real = [s.acf_rest[0] for s in real]
     assert min(rest_real) <= np.median([s.acf_rest[0] for s in gen]) <= max(rest_real)
 
 
 @needs_data
-def test_tails_within_real_range(real: list[C.SessionStats], gen: list[C.SessionStats]
-                                 ) -> None:
+def test_tails_within_real_range(real: list[C.SessionStats], gen: list[C.SessionStats]) -> None:
     k = [s.kurtosis for s in real]
     assert min(k) <= np.median([s.kurtosis for s in gen]) <= max(k)
 
@@ -132,7 +134,9 @@ def test_channel_correlation_close_to_real(
     between = C.between_participant_distances(real, field)
     cross = C.cross_distances(gen, real, field)
     assert np.median(cross) <= np.quantile(between, 0.75), (
-        np.median(cross), np.quantile(between, [0.5, 0.75]))
+        np.median(cross),
+        np.quantile(between, [0.5, 0.75]),
+    )
 
 
 @needs_data
@@ -194,14 +198,26 @@ def test_statistics_can_tell_a_bad_generator_apart() -> None:
 def test_paper_subjects_take_the_table() -> None:
     subs = S.subjects()
     assert list(subs) == ["A", "B", "C", "D"]
-    assert (subs["A"].age, subs["A"].mas_extensor, subs["A"].mas_flexor) == (60, (2, 1, 1),
-                                                                              (2, 2, 2))
-    assert (subs["B"].age, subs["B"].mas_extensor, subs["B"].mas_flexor) == (39, (1, 0, 0),
-                                                                              (2, 3, 3))
-    assert (subs["C"].age, subs["C"].mas_extensor, subs["C"].mas_flexor) == (80, (0, 0, 1),
-                                                                              (1, 0, 2))
-    assert (subs["D"].age, subs["D"].mas_extensor, subs["D"].mas_flexor) == (66, (2, 0, 0),
-                                                                              (2, 2, 1))
+    assert (subs["A"].age, subs["A"].mas_extensor, subs["A"].mas_flexor) == (
+        60,
+        (2, 1, 1),
+        (2, 2, 2),
+    )
+    assert (subs["B"].age, subs["B"].mas_extensor, subs["B"].mas_flexor) == (
+        39,
+        (1, 0, 0),
+        (2, 3, 3),
+    )
+    assert (subs["C"].age, subs["C"].mas_extensor, subs["C"].mas_flexor) == (
+        80,
+        (0, 0, 1),
+        (1, 0, 2),
+    )
+    assert (subs["D"].age, subs["D"].mas_extensor, subs["D"].mas_flexor) == (
+        66,
+        (2, 0, 0),
+        (2, 2, 1),
+    )
     assert subs == S.subjects()  # fixed seeds
     # B has the highest flexor scores: most tone, co-activation and finger stretch reflex
     b = subs["B"]
@@ -358,8 +374,9 @@ def test_arm_lifted_adds_the_proximal_confound() -> None:
     assert rms(x1[after])[prox_ch].mean() > 1.3 * rms(x0[after])[prox_ch].mean()
     # the stroke synergy adds flexor activity with the elbow-flexor MAS
     flex_ch = np.argsort(np.asarray(subj.flex_pattern) / np.asarray(subj.prox_pattern))[-2:]
-    x2 = S.generate(replace(subj, lift_synergy=0.0), tl, mode=EMG_MODE_RAW, seed=7,
-                    arm_lifted=lifted)
+    x2 = S.generate(
+        replace(subj, lift_synergy=0.0), tl, mode=EMG_MODE_RAW, seed=7, arm_lifted=lifted
+    )
     assert rms(x1[after])[flex_ch].mean() > 1.2 * rms(x2[after])[flex_ch].mean()
 
 
