@@ -326,7 +326,7 @@ class App:
                 self.armed = self._allows(button, target)
                 if self.armed:
                     self.log.event("I", "ARMED", "resuming mode %d" % self.mode)
-            self.tendon.set_fraction(target if self.armed else 0.0)
+            self.tendon.set_fraction(target if self.armed and self.cfg["actuate"] else 0.0)
             self.duty = self.tendon.step(self.safety.max_duty())
         self.board.motor(self.duty)
 

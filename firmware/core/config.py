@@ -34,6 +34,7 @@ DEFAULTS = {
     "release_ms": 2500,
     "log_max_bytes": 65536,
     "myo_address": "",  # hex; empty: scan for the armband's control service
+    "actuate": True,  # False: classify and report, motor off (EMG without the orthosis)
 }
 
 CONFIG_FILE = "config.json"
