@@ -167,9 +167,8 @@ def _load_all(paths: Sequence[Path], meta: dict[str, Any] | None = None,
 
 
 def _disable(progress: bool | None, items: Sequence[Any]) -> bool | None:
-    if progress is False or len(items) < 2:
-        return True
-    return None
+    """tqdm's ``disable``: off with -q or for nothing to iterate, else only on a terminal."""
+    return True if progress is False or not items else None
 
 
 def _describe(s: se.Session) -> str:
@@ -200,10 +199,10 @@ def cmd_import(args: argparse.Namespace) -> int:
     staged: list[tuple[Path, Path]] = []
     try:
         for t, text in zip(targets, texts, strict=True):
-            fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=se.SUFFIX, dir=out)
+            fd, name = tempfile.mkstemp(prefix=".tmp-", suffix=se.SUFFIX, dir=out)
             with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
                 f.write(text)
-            staged.append((Path(tmp), t))
+            staged.append((Path(name), t))
         for tmp, t in staged:
             os.replace(tmp, t)
             _say(f"wrote {t}")
@@ -374,8 +373,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     sessions = _load_all(args.sessions, None, _progress(args))
     lo = _permille(args.l_open, "--l-open")
     lc = _permille(args.l_close, "--l-close")
-    results = [ev.evaluate(pkg, s, l_open=lo, l_close=lc, scheme=args.labelling)
-               for s in sessions]
+    results = [ev.evaluate(pkg, s, l_open=lo, l_close=lc, scheme=args.labelling,
+                           progress=_progress(args)) for s in sessions]
     names = _unique([r.session.name for r in results])
     out_json = []
     say = _err_plain if args.json else _say  # --json: stdout carries only the JSON

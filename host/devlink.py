@@ -146,6 +146,7 @@ class DeviceLink:
         self.telemetry: list[tuple] = []
         self.logs: list[str] = []
         self.on_telemetry: Callable[[tuple], None] | None = None
+        self.on_raw: Callable[[int, bytes], None] | None = None  # (device ticks, payload)
         self.error: Exception | None = None
         self._replies: queue.Queue[tuple[int, bytes]] = queue.Queue()
         self._decoder = frames.Decoder()
@@ -189,6 +190,9 @@ class DeviceLink:
                 self.on_telemetry(rec)
         elif typ == link.LOG_LINE:
             self.logs.append(payload.decode(errors="replace"))
+        elif typ == link.RAW_EMG:
+            if self.on_raw is not None and len(payload) == 20:
+                self.on_raw(struct.unpack_from("<I", payload)[0], payload[4:])
         else:
             self._replies.put((typ, payload))
 

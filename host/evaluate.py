@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from host import labels as lb
 from host import metrics
@@ -98,18 +99,24 @@ class OfflineRun:
 
 
 def run_intent(score: Score, open_index: int, X: np.ndarray, l_open: int, l_close: int,
-               window: int = WINDOW) -> OfflineRun:
+               window: int = WINDOW, progress: bool | None = False) -> OfflineRun:
     """The frames through ``core.intent.Intent`` (classifier adapter, median filter,
-    thresholds), exactly as the firmware steps it."""
+    thresholds), exactly as the firmware steps it. ``progress``: None shows a bar on a
+    terminal for long streams."""
     it = intent.Intent(intent.Classifier(score, open_index), window, l_open, l_close)
     n = len(X)
     p = np.empty(n, dtype=np.int64)
     p2 = np.empty(n, dtype=np.int64)
     cmd = np.empty(n, dtype=np.int8)
-    for k, row in enumerate(X.tolist()):
-        cmd[k] = it.step(row)
-        p[k] = it.p_open
-        p2[k] = it.p_open2
+    chunk = 2000
+    with tqdm(total=n, desc="offline intent", unit="frame", leave=False,
+              disable=True if progress is False or n < 10 * chunk else None) as bar:
+        for k, row in enumerate(X.tolist()):
+            cmd[k] = it.step(row)
+            p[k] = it.p_open
+            p2[k] = it.p_open2
+            if k % chunk == chunk - 1:
+                bar.update(chunk)
     return OfflineRun(p_open=p, p_open2=p2, command=cmd)
 
 
@@ -210,7 +217,7 @@ def score(cmd: np.ndarray, frame_labels: np.ndarray, t_s: np.ndarray) -> dict[st
     t = np.asarray(t_s)[keep]
     if c.size < 2:
         raise Refused("fewer than two labelled frames to score")
-    s = metrics.summary(c, g, t)
+    s: dict[str, Any] = metrics.summary(c, g, t)
     rep = metrics.correct_events(c, g, t)
     s["events"] = [
         {"t_s": r.event.t_s, "label": metrics.LABEL_NAMES[r.event.label],
@@ -219,7 +226,7 @@ def score(cmd: np.ndarray, frame_labels: np.ndarray, t_s: np.ndarray) -> dict[st
     ]
     sus = sustained_spurious(c, g, t)
     s["n_sustained_spurious"] = int(sus.size)
-    s["sustained_spurious_per_min"] = sus.size / (s["duration_s"] / 60.0)
+    s["sustained_spurious_per_min"] = sus.size / (float(s["duration_s"]) / 60.0)
     s["n_unlabelled_frames"] = int((~keep).sum())
     return s
 
@@ -317,7 +324,8 @@ class Evaluation:
 
 
 def evaluate(pkg: ModelPackage, session: Session, *, l_open: int | None = None,
-             l_close: int | None = None, scheme: str = "auto") -> Evaluation:
+             l_close: int | None = None, scheme: str = "auto",
+             progress: bool | None = False) -> Evaluation:
     """Run a model package over a session on the firmware's intent code and score it.
     ``l_open`` / ``l_close`` (permille) override the package's thresholds."""
     if pkg.emg_mode is not None and pkg.emg_mode != session.rec.emg_mode:
@@ -328,7 +336,8 @@ def evaluate(pkg: ModelPackage, session: Session, *, l_open: int | None = None,
         raise Refused(f"session {session.name} is too short to make feature frames")
     lo = pkg.l_open if l_open is None else int(l_open)
     lc = pkg.l_close if l_close is None else int(l_close)
-    run = run_intent(pkg.score, int(pkg.manifest["open_index"]), fr.X, lo, lc, pkg.window)
+    run = run_intent(pkg.score, int(pkg.manifest["open_index"]), fr.X, lo, lc, pkg.window,
+                     progress)
     m = score(run.command, fr.labels, fr.t_s)
     return Evaluation(session=session, frames=fr, run=run, l_open=lo, l_close=lc, metrics=m,
                       model_id=str(pkg.manifest.get("model_id", "?")))

@@ -151,11 +151,11 @@ def table2_rows(evaluations: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     for subject in sorted({k[0] for k in acc}):
         row: dict[str, Any] = {"subject": subject}
         for dev, tag in ((False, "without"), (True, "with")):
-            a = acc.get((subject, dev))
-            row[f"{tag}_accuracy"] = a[0] / a[1] if a and a[1] else None
-            row[f"{tag}_correct"] = int(a[2]) if a else None
-            row[f"{tag}_events"] = int(a[3]) if a else None
-            row[f"{tag}_sessions"] = int(a[4]) if a else 0
+            got = acc.get((subject, dev))
+            row[f"{tag}_accuracy"] = got[0] / got[1] if got and got[1] else None
+            row[f"{tag}_correct"] = int(got[2]) if got else None
+            row[f"{tag}_events"] = int(got[3]) if got else None
+            row[f"{tag}_sessions"] = int(got[4]) if got else 0
         rows.append(row)
     return rows
 

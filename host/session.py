@@ -118,7 +118,7 @@ class Session:
 def from_recording(rec: Recording, meta: dict[str, Any]) -> Session:
     """A session without the device around a loaded public recording."""
     n = len(rec)
-    full = {k: None for k in REQUIRED_META}
+    full: dict[str, Any] = dict.fromkeys(REQUIRED_META)
     full.update(meta)
     full["emg_mode"] = rec.emg_mode
     full["rate_hz"] = float(rec.rate_hz)
@@ -148,7 +148,7 @@ def _header(meta: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _num(v: float) -> str:
+def _num(v: float | None) -> str:
     return "" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}"
 
 
@@ -358,8 +358,8 @@ def read_session(path: str | Path) -> Session:
     meta_line: dict[str, int] = {}
     k = 1
     while k < len(lines) and lines[k].startswith("#"):
-        body = lines[k][1:].strip()
-        key, sep, value = body.partition(":")
+        entry = lines[k][1:].strip()
+        key, sep, value = entry.partition(":")
         key = key.strip()
         if not sep or not key.isidentifier():
             raise RecordingError(path, k + 1, f"metadata line must be '# key: <JSON>', got "
@@ -387,8 +387,8 @@ def read_session(path: str | Path) -> Session:
     try:
         _check_meta(meta)
     except ValueError as e:
-        bad = next((m for m in ("emg_mode", "rate_hz", *TEXT_META) if m in str(e)), "emg_mode")
-        raise RecordingError(path, meta_line.get(bad, header_line), str(e)) from None
+        key = next((m for m in ("emg_mode", "rate_hz", *TEXT_META) if m in str(e)), "emg_mode")
+        raise RecordingError(path, meta_line.get(key, header_line), str(e)) from None
     mode = int(meta["emg_mode"])
     rate = float(meta["rate_hz"])
 

@@ -17,9 +17,9 @@ _HALF = const(0x20000000)
 _REPLY_HEAD = "<BQiBBiH"
 _REPLY_HEAD_LEN = const(21)
 _SYNC_HEAD = const(14)  # u8 tag, u64 t_wake, i16 duty, u8 led, u16 n_req
-_REQ_MAX = const(2048)
-_TX_MAX = const(8192)
-_RX_MAX = const(1024)
+_REQ_MAX = const(512)
+_TX_MAX = const(2048)
+_RX_MAX = const(512)
 
 
 class _Dout:

@@ -10,6 +10,7 @@ Every control period (default 100 Hz):
 The loop never dies on an exception: it records it, goes safe and carries on.
 """
 import gc
+import struct
 from array import array
 
 from micropython import const
@@ -72,6 +73,7 @@ class App:
         self.usb = link.Link("usb", board.serial_write, self.auth, self._on_message, True)
         self.log.tap = self._log_to_host
         self._rx = bytearray(64)
+        self._raw_msg = bytearray(20)
         self.myo = None
         self.myo_state = 0
         self.ble_server = None
@@ -213,6 +215,10 @@ class App:
             t = ring.t
             if self.envelope is not None:
                 err = myo.decode_raw(slot, n, self._s1, self._s2)
+                if not err and self.cfg["stream_raw"]:
+                    struct.pack_into("<I", self._raw_msg, 0, t)
+                    self._raw_msg[4:20] = slot[:16]
+                    self.usb.send(link.RAW_EMG, self._raw_msg)
                 if not err:
                     if self.envelope.push(self._s1):
                         self._frame(self.envelope.frame, t)

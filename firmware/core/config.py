@@ -35,6 +35,7 @@ DEFAULTS = {
     "log_max_bytes": 65536,
     "myo_address": "",  # hex; empty: scan for the armband's control service
     "actuate": True,  # False: classify and report, motor off (EMG without the orthosis)
+    "stream_raw": False,  # also send every raw EMG payload to the host (recording)
 }
 
 CONFIG_FILE = "config.json"

@@ -40,6 +40,7 @@ TELEMETRY = const(0x85)
 MODEL = const(0x86)
 LOG_CHUNK = const(0x87)
 LOG_LINE = const(0x88)
+RAW_EMG = const(0x89)  # u32 t_us + one raw Myo EMG payload, while recording
 
 R_VERSION = const(1)
 R_MALFORMED = const(2)

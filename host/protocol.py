@@ -1,0 +1,201 @@
+"""The guided training protocol (paper, Section IV-C and Table I), run by the host with the
+device attached: it shows each cue with a countdown and a progress bar, commands the
+tendon through the device at the right phases (retract while the subject keeps opening,
+extend while the subject keeps closing), and writes a labelled session as it goes.
+
+The clock is the device's: phases start and end on the timestamps of the EMG the device
+streams, so a slow host shifts nothing, and the same code runs against the emulator.
+"""
+
+from __future__ import annotations
+
+import queue
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from host import labels as lb
+from host.devlink import DeviceLink
+from host.session import SessionWriter
+
+TICKS = 1 << 30  # device ticks_us period
+SAMPLE_US = 5_000  # 200 Hz raw: the two samples of a notification are 5 ms apart
+
+
+@dataclass(frozen=True)
+class Phase:
+    instruction: str  # "relax" | "open" | "close"
+    seconds: float
+    tendon: float | None = None  # tendon target to command when the phase starts
+    note: str = ""  # what the screen says besides the cue
+
+
+def table1(cycles: int = 2, scale: float = 1.0) -> tuple[Phase, ...]:
+    """The protocol with the device: ~22.5 s a cycle, the paper's ~45 s for two."""
+    one = (
+        Phase("relax", 5.0 * scale, 0.0, "tendon extended"),
+        Phase("open", 2.0 * scale, None, "try to open"),
+        Phase("open", 2.5 * scale, 1.0, "keep opening: the glove opens your hand"),
+        Phase("open", 2.0 * scale, None, "keep the hand open"),
+        Phase("relax", 3.0 * scale, None, "relax, the glove holds the hand open"),
+        Phase("close", 2.0 * scale, None, "try to close"),
+        Phase("close", 2.5 * scale, 0.0, "keep closing: the glove lets go"),
+        Phase("relax", 3.5 * scale, None, "relax"),
+    )
+    return one * cycles
+
+
+def cues_only(cycles: int = 2, scale: float = 1.0) -> tuple[Phase, ...]:
+    """Without the device operating: open / relax / close cues only."""
+    one = (Phase("relax", 5.0 * scale), Phase("open", 5.0 * scale),
+           Phase("relax", 5.0 * scale), Phase("close", 5.0 * scale))
+    return one * cycles + (Phase("relax", 2.5 * scale),)
+
+
+def text_screen(stream=sys.stderr) -> Callable[[str, str, float, float], None]:
+    """Cue, countdown and progress bar on a terminal line."""
+    last = [""]
+
+    def show(cue: str, note: str, seconds_left: float, progress: float) -> None:
+        bar = "#" * int(progress * 30)
+        line = f"\r{cue.upper():6s} {seconds_left:4.1f} s [{bar:30s}] {100 * progress:3.0f}%  {note}"
+        if line != last[0]:
+            stream.write(line.ljust(90))
+            stream.flush()
+            last[0] = line
+    return show
+
+
+class _Unwrap:
+    def __init__(self) -> None:
+        self._last: int | None = None
+        self._base = 0
+
+    def __call__(self, t: int) -> int:
+        if self._last is not None and t < self._last - TICKS // 2:
+            self._base += TICKS
+        self._last = t
+        return self._base + t
+
+
+class GuidedRecorder:
+    """Runs `phases` on an attached device and records the session to `path`."""
+
+    def __init__(self, dev: DeviceLink, phases: tuple[Phase, ...], path: Path,
+                 meta: dict[str, Any], *, operate: bool = True,
+                 screen: Callable[[str, str, float, float], None] | None = None,
+                 lead_s: float = 1.0):
+        if not phases:
+            raise ValueError("a protocol needs at least one phase")
+        self.dev = dev
+        self.phases = phases
+        self.path = Path(path)
+        self.meta = dict(meta)
+        self.operate = operate
+        self.screen = screen or text_screen()
+        self.lead_us = round(lead_s * 1e6)
+        self.starts: list[int] = []
+        self.rows = 0
+        self._raw: queue.Queue[tuple[int, bytes]] = queue.Queue()
+        self._x_mm = 0.0
+        self._force_n = 0.0
+        self._target = 0.0
+        self._stroke = 20.0
+
+    @property
+    def duration_s(self) -> float:
+        return sum(p.seconds for p in self.phases)
+
+    def _on_telemetry(self, rec: tuple) -> None:
+        self._x_mm = rec[7] / 100.0
+        self._force_n = rec[8] / 10.0
+
+    def _device_state(self) -> str:
+        x, s = self._x_mm, self._stroke
+        if self._target >= 0.5:
+            return "retracted" if x >= s - 0.5 else "retracting"
+        return "extended" if x <= 0.5 else "extending"
+
+    def run(self, timeout_s: float | None = None) -> Path:
+        dev = self.dev
+        if dev.info is None:
+            dev.wait_ready()
+        if self.operate:
+            self._stroke = float(dev.config_get("stroke_mm"))  # type: ignore[arg-type]
+            dev.set_mode("host")
+            dev.tendon(0.0)
+        dev.on_telemetry = self._on_telemetry
+        dev.on_raw = lambda t, payload: self._raw.put((t, payload))
+        dev.config_set(stream_raw=True)
+        unwrap = _Unwrap()
+        meta = {**self.meta, "emg_mode": 3, "rate_hz": 200.0,
+                "protocol": "table1" if self.operate else "cues"}
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        try:
+            with SessionWriter(self.path, meta) as w:
+                t0 = None
+                end = None
+                phase = -1
+                while True:
+                    if deadline is not None and time.monotonic() > deadline:
+                        raise TimeoutError(f"protocol did not finish in {timeout_s} s")
+                    try:
+                        t_raw, payload = self._raw.get(timeout=1.0)
+                    except queue.Empty:
+                        continue
+                    t = unwrap(t_raw)
+                    if t0 is None:
+                        t0 = t + self.lead_us
+                        acc = t0
+                        for p in self.phases:
+                            self.starts.append(acc)
+                            acc += round(p.seconds * 1e6)
+                        end = acc
+                    assert end is not None
+                    if t < t0:
+                        continue
+                    if t >= end:
+                        break
+                    while phase + 1 < len(self.starts) and t >= self.starts[phase + 1]:
+                        phase += 1
+                        self._enter(phase)
+                    p = self.phases[phase]
+                    left = (self.starts[phase] + p.seconds * 1e6 - t) / 1e6
+                    self.screen(p.instruction, p.note, left, (t - t0) / (end - t0))
+                    self._write(w, t, payload, p.instruction)
+        finally:
+            dev.on_raw = None
+            dev.config_set(stream_raw=False)
+            if self.operate:
+                dev.tendon(0.0)
+        return self.path
+
+    def _enter(self, k: int) -> None:
+        p = self.phases[k]
+        if self.operate and p.tendon is not None:
+            self._target = p.tendon
+            self.dev.tendon(p.tendon)
+
+    def _write(self, w: SessionWriter, t: int, payload: bytes, instruction: str) -> None:
+        first = [b - 256 if b > 127 else b for b in payload[:8]]
+        second = [b - 256 if b > 127 else b for b in payload[8:16]]
+        state = self._device_state() if self.operate else None
+        pos = self._x_mm if self.operate else None
+        force = self._force_n if self.operate else None
+        for dt, row in ((SAMPLE_US, first), (0, second)):
+            w.append((t - dt) / 1e6, row, instruction, state, pos, force)
+            self.rows += 1
+
+
+def expected_labels(phases: tuple[Phase, ...]) -> list[str]:
+    """The device-state sequence Table I expects, phase by phase (for documentation)."""
+    out = []
+    target = 0.0
+    for p in phases:
+        if p.tendon is not None:
+            target = p.tendon
+        out.append(lb.DEVICE_NAMES[lb.RETRACTING if target else lb.EXTENDED])
+    return out
