@@ -30,10 +30,11 @@ from hil.plant import Plant, PlantParams
 from hil.rig import Rig, RunResult
 from hil.serial_port import SerialPort
 from hil.subjects import SubjectParams, SubjectStream, subjects
-from host import labels as lb
-from host import metrics, protocol
+from host import evaluate as ev
+from host import metrics, protocol, report
 from host import session as sess
-from host import train as tr
+from host import thresholds as th
+from host.cli import manifest_extra
 from host.datasets import CLOSE, OPEN, RELAX
 from host.devlink import DeviceLink, SerialTransport
 from host.firmware import use_firmware
@@ -54,6 +55,7 @@ STROKE_MM = 20.0
 OBJECT_MM = 10.0  # the object's width in tendon millimetres of finger opening
 CLEARANCE_MM = 2.0
 REACTION_S = 0.4  # pressing the button with the other hand after a cue
+PROTOCOL_START_US = 4_000_000  # device time the guided protocol starts at, in the emulator
 KEY = bytes(range(32))  # the clinic workstation's secret for these emulated devices
 
 
@@ -200,14 +202,15 @@ class Session:
         screen = Screen()
         port = SerialPort(pty=True)
         rig = self._rig(screen, port, mode="button" if not operate else "host",
-                        actuate=operate)
-        rig.max_speed = 8.0  # the host paces the tendon commands on device time
+                        actuate=operate, stream_raw=True)
+        rig.max_speed = 8.0  # leaves the host time to join before the protocol starts
         phases = protocol.table1() if operate else protocol.cues_only()
         path = self.out / f"{name}.session.csv"
         path.unlink(missing_ok=True)
         out: list[RunResult] = []
         total = protocol.GuidedRecorder(None, phases, path, {}).duration_s  # type: ignore[arg-type]
-        runner = threading.Thread(target=lambda: out.append(rig.run(total + 6.0)), daemon=True)
+        runner = threading.Thread(target=lambda: out.append(
+            rig.run(PROTOCOL_START_US / 1e6 + total + 1.0)), daemon=True)
         runner.start()
         dev = DeviceLink(SerialTransport(port.path), key=KEY, timeout=20.0)
         try:
@@ -217,7 +220,7 @@ class Session:
                  "armband_orientation": "LED towards the back of the hand",
                  "firmware_version": "emulated", "model_version": None,
                  "date": time.strftime("%Y-%m-%dT%H:%M:%S")},
-                operate=operate, screen=lambda *a: None)
+                operate=operate, screen=lambda *a: None, start_tick=PROTOCOL_START_US)
             screen.cue_at = lambda t: _cue_from(rec, phases, t)
             if not dev.wait_ready().provisioned:
                 dev.provision(KEY)  # the clinic's first connection, over USB
@@ -228,25 +231,32 @@ class Session:
         return path
 
     def train(self, session_path: Path, name: str):
-        s = sess.read_session(session_path)
-        rows, last = features.raw_to_frames(s.rec.emg.tolist())
-        idx = np.asarray(last)
-        X = np.asarray(rows, dtype=np.int64)
-        y, scheme = lb.label(s.instruction[idx], s.device[idx])
-        keep = y >= 0
-        frames = tr.Frames(X=X[keep], y=y[keep].astype(int), t_s=s.rec.t_s[idx][keep],
-                           emg_mode=myo.EMG_RAW)
-        model = tr.train_forest(frames, n_estimators=10, max_depth=8, seed=self.seed)
-        pkg = export_forest(model, self.out / f"package-{name}",
-                            model_id=f"{self.subject.id}-{name}",
-                            extra_manifest=demo.manifest_extra(), profile=self.profile,
-                            train_data=(frames.X, frames.y))
-        return pkg, scheme, int(keep.sum())
+        """The workbench's own training: labels (Table I or plain), the forest within the
+        profile's limits, L_O / L_C chosen by cross-validation over the session's cycles."""
+        session = sess.read_session(session_path)
+        frames = ev.session_frames(session)
+        trained = th.train([frames], th.Limits.for_profile(self.profile), seed=self.seed,
+                           progress=False)
+        X = frames.X[frames.labelled]
+        y = frames.labels[frames.labelled].astype(np.int64)
+        pkg = export_forest(trained.model, self.out / f"package-{name}",
+                            model_id=f"{self.subject.id}-{name}", profile=self.profile,
+                            train_data=(X, y),
+                            extra_manifest=manifest_extra(myo.EMG_RAW, trained.l_open,
+                                                          trained.l_close,
+                                                          {"sessions": [name]}))
+        return pkg, frames.scheme, int(frames.labelled.sum()), (trained.l_open, trained.l_close)
+
+    def redon(self, rotation: float) -> None:
+        """The armband comes off and goes back on, rotated by `rotation` electrodes."""
+        self.stream = SubjectStream(self.subject, mode=myo.EMG_RAW, seed=self.seed + 1000,
+                                    rotation=rotation)
 
     # -- the experiments ------------------------------------------------------------------
 
     def run_cues(self, package: Path, phases: list[tuple[int, float, float]], *,
-                 actuate: bool) -> tuple[RunResult, np.ndarray]:
+                 actuate: bool, unscored_s: float = 0.0) -> Trial:
+        """A cued test on the device in EMG mode; scored from `unscored_s` into it."""
         screen = Screen()
         install_emulated(self.image, self.flash, package, self._config(mode="emg"))
         rig = self._rig_keep(screen, actuate=actuate)
@@ -254,10 +264,7 @@ class Session:
         cue_at, lifted_at, end, _ = timeline(phases, t0)
         screen.cue_at, screen.lifted_at = cue_at, lifted_at
         res = rig.run(end / 1e6 + 0.5)
-        tel = res.telemetry
-        keep = tel["t_us"] >= t0
-        gt = metrics.intent_to_label(np.array([cue_at(int(t)) for t in tel["t_us"][keep]]))
-        return res, gt
+        return Trial(res, cue_at, t0 + round(unscored_s * 1e6))
 
     def _rig_keep(self, screen: Screen, **cfg) -> Rig:
         """A rig on the flash as it is (package installed), config updated."""
@@ -270,16 +277,6 @@ class Session:
         rig = Rig(self.flash, plant, src, profile=self.profile)  # type: ignore[arg-type]
         rig.effort = effort(screen)
         return rig
-
-    def score(self, res: RunResult, gt: np.ndarray, t0: int) -> dict:
-        tel = res.telemetry
-        keep = tel["t_us"] >= t0
-        cmd = tel["command"][keep].astype(int)
-        s = metrics.summary(cmd, gt, tel["t_us"][keep] / 1e6)
-        return {"accuracy": 100 * s["accuracy"], "events": s["n_events"],
-                "correct": s["n_correct"], "latency_s": s["median_latency_s"],
-                "spurious_per_min": s["spurious_changes_per_min"],
-                "peak_force_n": float(res.trace["tension_n"].max())}
 
     def pick_and_place(self, package: Path | None, attempts: int = 6, button: bool = False
                        ) -> dict:
@@ -305,8 +302,55 @@ class Session:
         res = rig.run(end / 1e6 + 0.5)
         ok = sum(t.success for t in tasks)
         reasons = [t.reason for t in tasks]
+        tel = res.telemetry
+        reach = np.zeros(len(tel), dtype=bool)
+        for k in range(attempts):
+            reach |= (tel["t_us"] >= starts[6 * k + 1]) & (tel["t_us"] < starts[6 * k + 2])
+        opened = float(np.mean(tel["command"][reach] == 1)) if reach.any() else 0.0
         return {"success": ok, "attempts": attempts, "reasons": reasons,
+                "open_command_share_in_reach": opened,
                 "peak_force_n": float(res.trace["tension_n"].max())}
+
+
+@dataclass
+class Trial:
+    """One cued test run and how to score it."""
+
+    res: RunResult
+    cue_at: Callable[[int], int]
+    t_from: int
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        tel = self.res.telemetry
+        keep = tel["t_us"] >= self.t_from
+        t = tel["t_us"][keep]
+        return {
+            "t_s": t / 1e6,
+            "gt": metrics.intent_to_label(np.array([self.cue_at(int(x)) for x in t])),
+            "cmd": tel["command"][keep].astype(int),
+            "p_open2": tel["p_open2"][keep],
+            "emg": np.stack([tel[f"e{i}"][keep] for i in range(8)], axis=1),
+        }
+
+    def score(self) -> dict:
+        a = self.arrays()
+        s = metrics.summary(a["cmd"], a["gt"], a["t_s"])
+        return {"accuracy": 100 * s["accuracy"], "events": s["n_events"],
+                "correct": s["n_correct"], "latency_s": s["median_latency_s"],
+                "spurious_per_min": s["spurious_changes_per_min"],
+                "peak_force_n": float(self.res.trace["tension_n"].max()),
+                "event_list": [{"t_s": float(a["t_s"][e.event.index]),
+                                "label": "open" if e.event.label else "close",
+                                "correct": bool(e.correct)}
+                               for e in metrics.correct_events(a["cmd"], a["gt"],
+                                                               a["t_s"]).results]}
+
+    def figure(self, path: Path, title: str, l_open: int, l_close: int) -> Path:
+        a = self.arrays()
+        return report.trace_figure(path, t_s=a["t_s"], labels=a["gt"], command=a["cmd"],
+                                   p_open2=a["p_open2"], emg_t=a["t_s"], emg=a["emg"],
+                                   events=self.score()["event_list"], l_open=l_open,
+                                   l_close=l_close, title=title)
 
 
 class PickPlace:
@@ -372,32 +416,119 @@ def _spasticity(s: SubjectParams) -> float:
 
 
 def cue_test(open_s: float = 4.0, other_s: float = 4.0, cycles: int = 9,
-             alternate_close: bool = True) -> list[tuple[int, float, float]]:
+             alternate_close: bool = True, close_every: bool = False
+             ) -> list[tuple[int, float, float]]:
+    """Open cues separated by relax (or, alternately or always, close) cues: 2 events a
+    cycle, 18 for the default 9 cycles (the paper's subjects had 10 to 18)."""
     phases = [(RELAX, 3.0, 0.0)]
     for k in range(cycles):
         phases.append((OPEN, open_s, 0.0))
-        phases.append(((CLOSE if (alternate_close and k % 2) else RELAX), other_s, 0.0))
+        close = close_every or (alternate_close and k % 2)
+        phases.append(((CLOSE if close else RELAX), other_s, 0.0))
     return phases
 
 
-def run_subject(subject: SubjectParams, out: Path, image: Path, seed: int = 0) -> SubjectResult:
+def run_subject(subject: SubjectParams, out: Path, image: Path, seed: int = 0,
+                robustness: bool = True) -> SubjectResult:
     s = Session(subject, out, image, seed=seed)
     r = SubjectResult(subject.id)
-    t0 = round(demo.BOOT_TO_STREAM_S * 1e6) + 1_000_000
-    # (1) without the device operating
-    path1 = s.record("cues", operate=False)
-    pkg1, scheme1, n1 = s.train(path1, "cues")
-    res, gt = s.run_cues(pkg1.dir, cue_test(alternate_close=True), actuate=False)
-    r.exp["1"] = {**s.score(res, gt, t0), "labels": scheme1, "train_frames": n1}
-    # (2) with the device operating, Table I training
-    path2 = s.record("table1", operate=True)
-    pkg2, scheme2, n2 = s.train(path2, "table1")
-    res, gt = s.run_cues(pkg2.dir, cue_test(alternate_close=False), actuate=True)
-    r.exp["2"] = {**s.score(res, gt, t0), "labels": scheme2, "train_frames": n2}
-    # (3), (4) pick and place
+    sid = subject.id
+    # (1) without the device operating: cues-only training, motor off in the test
+    pkg1, scheme1, n1, th1 = s.train(s.record("cues", operate=False), "cues")
+    trial = s.run_cues(pkg1.dir, cue_test(alternate_close=True), actuate=False)
+    r.exp["1"] = {**trial.score(), "labels": scheme1, "train_frames": n1, "thresholds": th1,
+                  "figure": str(trial.figure(out / "exp1.png", f"Subject {sid}, without the "
+                                             "device operating", *th1))}
+    # (2) with the device operating: Table I training through the guided protocol
+    pkg2, scheme2, n2, th2 = s.train(s.record("table1", operate=True), "table1")
+    trial = s.run_cues(pkg2.dir, cue_test(alternate_close=False), actuate=True)
+    r.exp["2"] = {**trial.score(), "labels": scheme2, "train_frames": n2, "thresholds": th2,
+                  "figure": str(trial.figure(out / "exp2.png", f"Subject {sid}, with the "
+                                             "device operating", *th2))}
+    # (3), (4) pick and place, arm off the table
     r.exp["3"] = s.pick_and_place(pkg2.dir)
     r.exp["4"] = s.pick_and_place(None, button=True)
+    if not robustness:
+        return r
+    # robustness, all with the classifier from (2), in this order through the session
+    test = cue_test(alternate_close=False)
+    r.robustness["mid-session"] = s.run_cues(pkg2.dir, test, actuate=True).score()
+    fatigue = [(OPEN, 8.0, 0.0), (RELAX, 1.0, 0.0)] * 6  # sustained opening, unscored
+    r.robustness["after fatigue"] = s.run_cues(
+        pkg2.dir, fatigue + test, actuate=True, unscored_s=54.0).score()
+    lifted = [(c, d, 1.0) for c, d, _ in test]
+    r.robustness["unseen arm posture"] = s.run_cues(pkg2.dir, lifted, actuate=True).score()
+    r.robustness["orthosis-actuated close"] = s.run_cues(
+        pkg2.dir, cue_test(alternate_close=True, cycles=9, close_every=True),
+        actuate=True).score()
+    s.redon(rotation=0.5)
+    r.robustness["sensor shift"] = s.run_cues(pkg2.dir, test, actuate=True).score()
+    for cond in r.robustness.values():
+        cond.pop("event_list", None)
+    for e in ("1", "2"):
+        r.exp[e].pop("event_list", None)
     return r
+
+
+def _pct(v) -> str:
+    return "n/a" if v is None else f"{v:.1f} %"
+
+
+def write_report(results: list[SubjectResult], out: Path, seconds: float) -> Path:
+    L = ["# The clinic session on the emulated orthosis", "",
+         "Emulated subjects A-D (hil/subjects.py: clinical scores from the paper's Table, "
+         "EMG statistics calibrated on the real recordings, stroke effects modelled) trained "
+         "with the guided protocol through the host link and tested on the emulated "
+         f"orthosis. Figures as they fell, seed-fixed; the whole study took {seconds:.0f} s.",
+         "", "## Table II: non-functional motions (emulated | paper)", "",
+         "| subject | without device: accuracy | correct events | with device: accuracy "
+         "| correct events | L_O / L_C (1), (2) |", "|---|---|---|---|---|---|"]
+    for r in results:
+        p = PAPER.get(r.subject, {})
+        e1, e2 = r.exp["1"], r.exp["2"]
+        L.append(f"| {r.subject} | {_pct(e1['accuracy'])} \\| {p.get('acc1', 'n/a')} "
+                 f"| {e1['correct']}/{e1['events']} \\| {p.get('ev1', 'n/a')} "
+                 f"| {_pct(e2['accuracy'])} \\| {p.get('acc2', 'n/a')} "
+                 f"| {e2['correct']}/{e2['events']} \\| {p.get('ev2', 'n/a')} "
+                 f"| {e1['thresholds'][0] / 1000:.2f}/{e1['thresholds'][1] / 1000:.2f}, "
+                 f"{e2['thresholds'][0] / 1000:.2f}/{e2['thresholds'][1] / 1000:.2f} |")
+    L += ["", "## Table III: pick and place, correct tasks (emulated | paper)", "",
+          "| subject | EMG control | button control | EMG: open command share while "
+          "reaching |", "|---|---|---|---|"]
+    for r in results:
+        p = PAPER.get(r.subject, {})
+        e3, e4 = r.exp["3"], r.exp["4"]
+        L.append(f"| {r.subject} | {e3['success']}/{e3['attempts']} \\| "
+                 f"{p.get('pp_emg', 'n/a')} | {e4['success']}/{e4['attempts']} \\| "
+                 f"{p.get('pp_button', 'n/a')} | {100 * e3['open_command_share_in_reach']:.0f} % |")
+    L += ["", "## Peak tendon force in pick and place (emulated | paper)", "",
+          "| subject | EMG control | button control |", "|---|---|---|"]
+    for r in results:
+        p = PAPER.get(r.subject, {})
+        L.append(f"| {r.subject} | {r.exp['3']['peak_force_n']:.1f} N \\| "
+                 f"{p.get('f_emg', 'n/a')} | {r.exp['4']['peak_force_n']:.1f} N \\| "
+                 f"{p.get('f_button', 'n/a')} |")
+    conds = list(results[0].robustness) if results and results[0].robustness else []
+    if conds:
+        L += ["", "## Robustness (classifier from experiment 2; accuracy, correct events, "
+              "spurious changes per minute)", "",
+              "| subject | " + " | ".join(conds) + " |", "|---|" + "---|" * len(conds)]
+        for r in results:
+            cells = [f"{_pct(c['accuracy'])}, {c['correct']}/{c['events']}, "
+                     f"{c['spurious_per_min']:.1f}/min" for c in r.robustness.values()]
+            L.append(f"| {r.subject} | " + " | ".join(cells) + " |")
+    L += ["", "## Pick-and-place failures", ""]
+    for r in results:
+        reasons = [x for x in r.exp["3"]["reasons"] if x != "ok"]
+        L.append(f"- {r.subject}, EMG: " + ("; ".join(sorted(set(reasons))) or "none"))
+    L += ["", "## Figures", ""]
+    for r in results:
+        for e in ("1", "2"):
+            fig = Path(r.exp[e]["figure"])
+            L.append(f"![subject {r.subject}, experiment {e}]({fig.relative_to(out)})")
+    path = out / "report.md"
+    path.write_text("\n".join(L) + "\n")
+    return path
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -405,17 +536,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("build/study"))
     ap.add_argument("--subjects", default="ABCD")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--quick", action="store_true", help="the four experiments only")
     args = ap.parse_args(argv)
+    t_start = time.perf_counter()
     image = build_image("emu", args.out / "image")
     results = []
     for sid in args.subjects:
         t = time.perf_counter()
-        res = run_subject(subjects()[sid], args.out / sid, image, seed=args.seed)
-        results.append(res)
-        print(f"subject {sid}: {json.dumps(res.exp, default=str)} "
-              f"({time.perf_counter() - t:.0f} s)", file=sys.stderr)
+        results.append(run_subject(subjects()[sid], args.out / sid, image, seed=args.seed,
+                                   robustness=not args.quick))
+        print(f"subject {sid} done in {time.perf_counter() - t:.0f} s", file=sys.stderr)
     (args.out / "study.json").write_text(json.dumps([r.__dict__ for r in results], indent=1,
                                                     default=str))
+    rep = write_report(results, args.out, time.perf_counter() - t_start)
+    print(rep.read_text())
+    print(f"report: {rep}")
     return 0
 
 

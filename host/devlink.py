@@ -265,9 +265,13 @@ class DeviceLink:
     def set_mode(self, mode: str) -> None:
         self.request(self.signed(link.MODE, bytes((MODES[mode],))), (link.ACK,))
 
-    def tendon(self, fraction: float) -> None:
+    def tendon(self, fraction: float, at_tick: int | None = None) -> None:
+        """Tendon target as a share of the stroke (host mode), now or at a device tick."""
         permille = round(min(max(fraction, 0.0), 1.0) * 1000)
-        self.request(self.signed(link.TENDON, struct.pack("<H", permille)), (link.ACK,))
+        inner = struct.pack("<H", permille)
+        if at_tick is not None:
+            inner += struct.pack("<I", at_tick & 0x3FFFFFFF)
+        self.request(self.signed(link.TENDON, inner), (link.ACK,))
 
     def config_get(self, key: str) -> object:
         import json

@@ -4,7 +4,8 @@ tendon through the device at the right phases (retract while the subject keeps o
 extend while the subject keeps closing), and writes a labelled session as it goes.
 
 The clock is the device's: phases start and end on the timestamps of the EMG the device
-streams, so a slow host shifts nothing, and the same code runs against the emulator.
+streams, and each tendon command is sent ahead with the device tick it takes effect at,
+so a slow host shifts nothing, and the same code runs against the emulator.
 """
 
 from __future__ import annotations
@@ -87,7 +88,7 @@ class GuidedRecorder:
     def __init__(self, dev: DeviceLink, phases: tuple[Phase, ...], path: Path,
                  meta: dict[str, Any], *, operate: bool = True,
                  screen: Callable[[str, str, float, float], None] | None = None,
-                 lead_s: float = 1.0):
+                 lead_s: float = 1.0, start_tick: int | None = None):
         if not phases:
             raise ValueError("a protocol needs at least one phase")
         self.dev = dev
@@ -97,6 +98,8 @@ class GuidedRecorder:
         self.operate = operate
         self.screen = screen or text_screen()
         self.lead_us = round(lead_s * 1e6)
+        # the device tick the protocol starts at; None: lead_s after the first EMG seen
+        self.start_tick = start_tick
         self.starts: list[int] = []
         self.rows = 0
         self._raw: queue.Queue[tuple[int, bytes]] = queue.Queue()
@@ -104,6 +107,7 @@ class GuidedRecorder:
         self._force_n = 0.0
         self._target = 0.0
         self._stroke = 20.0
+        self._sent: set[int] = set()
 
     @property
     def duration_s(self) -> float:
@@ -148,12 +152,18 @@ class GuidedRecorder:
                         continue
                     t = unwrap(t_raw)
                     if t0 is None:
-                        t0 = t + self.lead_us
+                        if self.start_tick is None:
+                            t0 = t + self.lead_us
+                        elif t > self.start_tick:
+                            raise TimeoutError("the host joined after the protocol's start tick")
+                        else:
+                            t0 = self.start_tick
                         acc = t0
                         for p in self.phases:
                             self.starts.append(acc)
                             acc += round(p.seconds * 1e6)
                         end = acc
+                        self._schedule_next(-1)
                     assert end is not None
                     if t < t0:
                         continue
@@ -176,8 +186,20 @@ class GuidedRecorder:
     def _enter(self, k: int) -> None:
         p = self.phases[k]
         if self.operate and p.tendon is not None:
-            self._target = p.tendon
-            self.dev.tendon(p.tendon)
+            self._target = p.tendon  # the device switched at this phase's first tick
+        self._schedule_next(k)
+
+    def _schedule_next(self, k: int) -> None:
+        """Send the next tendon change ahead, stamped with the tick it starts at (the
+        device holds one pending change; changes are phases apart)."""
+        if not self.operate:
+            return
+        for j in range(k + 1, len(self.phases)):
+            if self.phases[j].tendon is not None:
+                if j not in self._sent:
+                    self._sent.add(j)
+                    self.dev.tendon(self.phases[j].tendon, at_tick=self.starts[j] % TICKS)
+                return
 
     def _write(self, w: SessionWriter, t: int, payload: bytes, instruction: str) -> None:
         first = [b - 256 if b > 127 else b for b in payload[:8]]

@@ -50,6 +50,11 @@ class App:
             board.COUNTS_PER_MM, cfg["stroke_mm"], cfg["control_hz"],
             cfg["kp"], cfg["ki"], cfg["kd"],
         )
+        self.calib = None  # boot-time stroke calibration, while it runs (core.calibrate)
+        if cfg["calibrate_at_boot"] and cfg["actuate"]:
+            from core.calibrate import Calibration
+
+            self.calib = Calibration(cfg)
         self.ring = PayloadRing(64)
         self._slot = bytearray(SLOT)
         self._s1 = array("l", [0] * myo.CHANNELS)
@@ -81,6 +86,8 @@ class App:
         self.duty = 0
         self.override = False  # button held in EMG mode
         self.host_fraction = 0.0
+        self.host_at = None  # a scheduled host target: (tick, target) in host_at/host_next
+        self.host_next = 0.0
         self._button = False
         self._button_raw = False
         self._x_prev = 0.0
@@ -131,6 +138,9 @@ class App:
         self.tendon.zero_here(self.board.encoder())
         self.log.event("I", "BOOT", "mode=%d emg_mode=%d stroke=%s" % (
             self.mode, self.emg_mode, self.cfg["stroke_mm"]))
+        if self.calib is not None:
+            self.log.event("I", "CALIBRATE", "at boot: %d permille up to %s N or %s mm" % (
+                self.calib.duty, self.calib.force_n, self.calib.max_mm))
         if self.myo is not None:  # already attached (tests drive the EMG themselves)
             return
         try:
@@ -140,7 +150,8 @@ class App:
             addr = self.cfg["myo_address"]
             self.myo = MyoCentral(bt, ble, self.emg_mode, self._on_notify, self.board.ticks_us,
                                   ticks.diff, self._myo_log,
-                                  bytes.fromhex(addr) if addr else None)
+                                  bytes.fromhex(addr) if addr else None,
+                                  on_address=self._remember_myo)
             ble.irq(self._ble_irq)
             self.myo.start()
         except Exception as e:
@@ -168,6 +179,18 @@ class App:
         if central is not None:
             central.irq(event, data)
 
+    def _remember_myo(self, addr):
+        """The armband a scan found streams: connect to it directly from now on."""
+        text = _hex(addr)
+        if text == self.cfg["myo_address"]:
+            return
+        self.cfg["myo_address"] = text
+        try:
+            config.save(self.board.ROOT, {"myo_address": text})
+            self.log.event("I", "MYO", "armband %s remembered" % text)
+        except OSError as e:
+            self.log.event("E", "MYO", "armband %s not saved: %r" % (text, e))
+
     def _myo_log(self, code, text):
         self.log.event("I", code, text)
 
@@ -183,6 +206,7 @@ class App:
             self.armed = False
             self.override = False
             self.host_fraction = 0.0
+            self.host_at = None
             self.log.event("I", "MODE", "mode %d" % mode)
             self.board.led(LED_FOR_MODE[mode])
 
@@ -281,6 +305,10 @@ class App:
         if self.mode == MODE_BUTTON:
             return 1.0 if button else 0.0
         if self.mode == MODE_HOST:
+            at = self.host_at
+            if at is not None and ticks.diff(self.board.ticks_us(), at) >= 0:
+                self.host_fraction = self.host_next
+                self.host_at = None
             return self.host_fraction
         it = self.intent
         if it is None:
@@ -320,11 +348,13 @@ class App:
         emg_age = None
         if streaming and self._last_frame is not None:  # link down: no EMG, whatever came last
             emg_age = ticks.diff(now, self._last_frame)
-        emg_needed = self.mode == MODE_EMG and not button
+        emg_needed = self.mode == MODE_EMG and not button and self.calib is None
         active = self.safety.check(
             now, self.duty, speed, self.tendon.target - x, emg_age, emg_needed)
         self._faults_changed(active, now)
-        if self.safety.safe():
+        if self.calib is not None:
+            self.duty = self._calibrate(self.calib, now, x, button)
+        elif self.safety.safe():
             self.armed = False
             self.duty = self._release(now)
         else:
@@ -335,6 +365,20 @@ class App:
             self.tendon.set_fraction(target if self.armed and self.cfg["actuate"] else 0.0)
             self.duty = self.tendon.step(self.safety.max_duty())
         self.board.motor(self.duty)
+
+    def _calibrate(self, cal, now, x, button):
+        """Boot-time stroke calibration drives the motor until it ends; then the mode
+        path (not armed yet: target 0) releases the tendon home."""
+        duty = cal.step(now, x, self.safety.force, len(self._tare) >= self.cfg["tare_samples"],
+                        self.safety.safe(), button, self.safety.max_duty())
+        if cal.running():
+            return duty
+        self.calib = None
+        self.tendon.pid.reset(x)
+        level, text = cal.finish(self.board.ROOT, self.cfg, faults.names(self.safety.active))
+        self.tendon.stroke = self.cfg["stroke_mm"]
+        self.log.event(level, "CALIBRATE", text, now)
+        return 0
 
     def _release(self, now):
         """Safe state: extend towards home for at most release_ms, then motor off."""

@@ -15,6 +15,10 @@ DEFAULTS = {
     "l_close": 600,
     "control_hz": 100,
     "stroke_mm": 20.0,
+    "calibrate_at_boot": False,  # True: measure the stroke at the next boot (core.calibrate)
+    "calib_force_n": 30.0,  # calibration stops at this tendon force: hand open against tone
+    "calib_max_mm": 24.0,  # ... or at this retraction (short of the 25 mm mechanical travel)
+    "calib_duty": 500,  # permille; its stall force must exceed calib_force_n
     "kp": 300.0,  # permille per mm
     "ki": 600.0,  # permille per mm s
     "kd": 4.0,  # permille per mm/s

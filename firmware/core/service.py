@@ -48,12 +48,20 @@ def handle(app, ln, typ, body, start, end):
         app.set_mode(want)
         ln.ack(typ)
     elif typ == link.TENDON:
-        if len(payload) != 2:
-            raise ValueError("tendon target is u16 permille")
+        # u16 target permille [, u32 device tick to apply it at: a protocol's phases then
+        # start on the device's clock, whatever the host's latency]
+        if len(payload) not in (2, 6):
+            raise ValueError("tendon target is u16 permille [+ u32 tick]")
         if app.mode != 2 or app.safety.safe():  # a fault holds the tendon released
             ln.nak(typ, link.R_DENIED)
             return
-        app.host_fraction = min(struct.unpack("<H", payload)[0], 1000) / 1000.0
+        target = min(struct.unpack_from("<H", payload)[0], 1000) / 1000.0
+        if len(payload) == 6:
+            app.host_at = struct.unpack_from("<I", payload, 2)[0]
+            app.host_next = target
+        else:
+            app.host_at = None
+            app.host_fraction = target
         ln.ack(typ)
     elif typ == link.MODEL_INFO:
         m = app.manifest or {}

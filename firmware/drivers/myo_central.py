@@ -3,7 +3,9 @@
 scan for the control service (or connect to a stored address) -> connect -> discover
 characteristics and CCCDs -> read firmware version -> never sleep -> enable notifications
 -> set EMG mode -> read battery -> vibrate once -> stream. On any loss:
-reconnect with bounded exponential backoff.
+reconnect with bounded exponential backoff. An armband found by a scan is, once it
+streams, connected to directly from then on, and handed to `on_address` (the app saves
+it, so the next boot connects without scanning).
 
 The IRQ handler only copies: EMG notifications go straight to `on_emg(char, data)`
 (which copies into the core's ring), everything else lands in preallocated fields; the
@@ -63,7 +65,8 @@ def _uuid16(bt, short):
 
 
 class MyoCentral:
-    def __init__(self, bt, ble, emg_mode, on_emg, ticks_us, ticks_diff, log, address=None):
+    def __init__(self, bt, ble, emg_mode, on_emg, ticks_us, ticks_diff, log, address=None,
+                 on_address=None):
         self._bt = bt
         self._ble = ble
         self.emg_mode = emg_mode
@@ -71,6 +74,7 @@ class MyoCentral:
         self._ticks = ticks_us
         self._diff = ticks_diff
         self._log = log
+        self._on_address = on_address  # on_address(addr): a scanned armband streams
         self._uuids = (
             _uuid16(bt, myo.COMMAND_CHAR), _uuid16(bt, myo.FIRMWARE_CHAR),
             _uuid16(bt, myo.FV_CHAR),
@@ -270,3 +274,7 @@ class MyoCentral:
             self.state = STREAMING
             self._backoff = _BACKOFF_MIN_US
             self._log("MYO", "streaming EMG mode %d, battery %d%%" % (self.emg_mode, self.battery))
+            if not self._known:  # found by a scan and proven a Myo: reconnect directly
+                self._known = True
+                if self._on_address is not None:
+                    self._on_address(bytes(self._addr))
