@@ -101,6 +101,7 @@ class EmulatedMyo:
         self.vibrations = 0
         self.commands: list[bytes] = []
         self.scanning_until: int | None = None
+        self.scans = 0  # scan requests seen (a central with a stored address never scans)
         self._next_adv = 0
         self.drop_p = 0.0
         self.corrupt_p = 0.0
@@ -123,6 +124,15 @@ class EmulatedMyo:
             self._emit(t_us, PERIPHERAL_DISCONNECT, struct.pack("<HB", self.conn, 0) + ADDRESS)
         self._drop_link()
         self._adv_resume = t_us + round(readvertise_s * 1e6)
+
+    def central_lost(self, t_us: int, supervision_s: float = 0.5) -> None:
+        """The central vanished without a word (its power was cut): the link's supervision
+        timeout ends it on this side, then the armband advertises again. Nothing in flight
+        reaches anyone; the stream's clock runs on."""
+        self._drop_link()
+        self._events.clear()
+        self.scanning_until = None
+        self._adv_resume = t_us + round(supervision_s * 1e6)
 
     def sleep(self, t_us: int) -> None:
         """The armband falls asleep: stops streaming, drops the link, stops advertising."""
@@ -150,6 +160,7 @@ class EmulatedMyo:
         if op == OP_ACTIVE:
             return
         if op == OP_SCAN:
+            self.scans += 1
             duration_ms, _active = struct.unpack_from("<iB", payload)
             self.scanning_until = t + max(duration_ms, 0) * 1000
             self._next_adv = t + HOP_US

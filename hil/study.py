@@ -285,6 +285,8 @@ class Session:
             install_emulated(self.image, self.flash, package, self._config(mode="emg"))
             rig = self._rig_keep(screen, mode="emg", actuate=True)
         else:
+            if not (self.flash / "config.json").exists():
+                install_emulated(self.image, self.flash, None, self._config(mode="button"))
             rig = self._rig_keep(screen, mode="button", actuate=True)
         t0 = round(demo.BOOT_TO_STREAM_S * 1e6) + 1_000_000
         one = [(RELAX, 2.0, 0.0), (OPEN, 3.5, 0.6), (CLOSE, 2.5, 1.0), (CLOSE, 3.0, 1.0),

@@ -165,17 +165,20 @@ class GuidedRecorder:
                         end = acc
                         self._schedule_next(-1)
                     assert end is not None
-                    if t < t0:
-                        continue
-                    if t >= end:
+                    if t >= end + SAMPLE_US:
                         break
-                    while phase + 1 < len(self.starts) and t >= self.starts[phase + 1]:
-                        phase += 1
-                        self._enter(phase)
-                    p = self.phases[phase]
-                    left = (self.starts[phase] + p.seconds * 1e6 - t) / 1e6
-                    self.screen(p.instruction, p.note, left, (t - t0) / (end - t0))
-                    self._write(w, t, payload, p.instruction)
+                    first = [b - 256 if b > 127 else b for b in payload[:8]]
+                    second = [b - 256 if b > 127 else b for b in payload[8:16]]
+                    for ts, row in ((t - SAMPLE_US, first), (t, second)):
+                        if ts < t0 or ts >= end:
+                            continue
+                        while phase + 1 < len(self.starts) and ts >= self.starts[phase + 1]:
+                            phase += 1
+                            self._enter(phase)
+                        p = self.phases[phase]
+                        left = (self.starts[phase] + p.seconds * 1e6 - ts) / 1e6
+                        self.screen(p.instruction, p.note, left, (ts - t0) / (end - t0))
+                        self._write(w, ts, row, p.instruction)
         finally:
             dev.on_raw = None
             dev.config_set(stream_raw=False)
@@ -201,15 +204,13 @@ class GuidedRecorder:
                     self.dev.tendon(self.phases[j].tendon, at_tick=self.starts[j] % TICKS)
                 return
 
-    def _write(self, w: SessionWriter, t: int, payload: bytes, instruction: str) -> None:
-        first = [b - 256 if b > 127 else b for b in payload[:8]]
-        second = [b - 256 if b > 127 else b for b in payload[8:16]]
-        state = self._device_state() if self.operate else None
-        pos = self._x_mm if self.operate else None
-        force = self._force_n if self.operate else None
-        for dt, row in ((SAMPLE_US, first), (0, second)):
-            w.append((t - dt) / 1e6, row, instruction, state, pos, force)
-            self.rows += 1
+    def _write(self, w: SessionWriter, t: int, row: list[int], instruction: str) -> None:
+        if self.operate:
+            w.append(t / 1e6, row, instruction, self._device_state(), self._x_mm,
+                     self._force_n)
+        else:
+            w.append(t / 1e6, row, instruction)
+        self.rows += 1
 
 
 def expected_labels(phases: tuple[Phase, ...]) -> list[str]:
