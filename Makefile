@@ -11,7 +11,7 @@ PORT    ?=
 PACKAGE ?=
 RUN_S   ?= 20
 
-.PHONY: setup demo test bench lint typecheck clean flash run
+.PHONY: setup demo replay test bench lint typecheck clean flash run
 
 setup: $(STAMP)
 
@@ -23,6 +23,9 @@ $(STAMP): requirements.txt pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
+	$(PY) -m hil.study --out $(BUILD)/study
+
+replay: $(STAMP)
 	$(PY) -m hil.demo --session $(SESSION) --profile $(PROFILE) --build $(BUILD)/demo
 
 test: $(STAMP)

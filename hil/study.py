@@ -41,7 +41,7 @@ from host.firmware import use_firmware
 from host.flash import build_image, install_emulated
 
 use_firmware()
-from core import features, myo  # noqa: E402
+from core import myo  # noqa: E402
 
 PAPER = {  # Tables II and III, and the peak tendon forces (N)
     "A": {"acc1": 85.2, "ev1": "11/18", "acc2": 93.6, "ev2": "16/18", "pp_emg": "6/13",
@@ -364,8 +364,7 @@ class PickPlace:
         self.success = False
         self.reason = "not judged"
         self._ok = True
-        reach, grasp, transport, release, back = starts[1], starts[2], starts[3], starts[4], \
-            starts[5]
+        grasp, release, back = starts[2], starts[4], starts[5]
         rig.at(grasp / 1e6, self._offer)
         rig.at(release / 1e6, self._check_hold)
         for k in range(0, int((back - release) / 20_000)):

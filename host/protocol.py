@@ -62,7 +62,8 @@ def text_screen(stream=sys.stderr) -> Callable[[str, str, float, float], None]:
 
     def show(cue: str, note: str, seconds_left: float, progress: float) -> None:
         bar = "#" * int(progress * 30)
-        line = f"\r{cue.upper():6s} {seconds_left:4.1f} s [{bar:30s}] {100 * progress:3.0f}%  {note}"
+        line = (f"\r{cue.upper():6s} {seconds_left:4.1f} s [{bar:30s}] {100 * progress:3.0f}%"
+                f"  {note}")
         if line != last[0]:
             stream.write(line.ljust(90))
             stream.flush()

@@ -3,9 +3,9 @@
 scan for the control service (or connect to a stored address) -> connect -> discover
 characteristics and CCCDs -> read firmware version -> never sleep -> enable notifications
 -> set EMG mode -> read battery -> vibrate once -> stream. On any loss:
-reconnect with bounded exponential backoff. An armband found by a scan is, once it
-streams, connected to directly from then on, and handed to `on_address` (the app saves
-it, so the next boot connects without scanning).
+reconnect with bounded exponential backoff. The first armband a scan finds is, once it
+streams, handed to `on_address` (the app saves it: the next boot connects to it without
+scanning).
 
 The IRQ handler only copies: EMG notifications go straight to `on_emg(char, data)`
 (which copies into the core's ring), everything else lands in preallocated fields; the
@@ -274,7 +274,7 @@ class MyoCentral:
             self.state = STREAMING
             self._backoff = _BACKOFF_MIN_US
             self._log("MYO", "streaming EMG mode %d, battery %d%%" % (self.emg_mode, self.battery))
-            if not self._known:  # found by a scan and proven a Myo: reconnect directly
-                self._known = True
-                if self._on_address is not None:
-                    self._on_address(bytes(self._addr))
+            report = self._on_address
+            if report is not None and not self._known:  # found by a scan, proven a Myo
+                self._on_address = None  # once per boot
+                report(bytes(self._addr))
