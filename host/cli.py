@@ -594,10 +594,14 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="force-noise seed (default 0)")
     p.add_argument("--force", action="store_true", help="replace an existing file")
     p.set_defaults(func=cmd_example)
+
+    from host import cli_device
+    cli_device.add_commands(sub, fmt, "exit codes:" + EXIT_CODES)
     return ap
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from host.devlink import LinkError
     ap = parser()
     try:
         args = ap.parse_args(argv)
@@ -618,6 +622,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (OutputError, FileExistsError, PermissionError) as e:
         _err(str(e))
         return EXIT_OUTPUT
+    except (LinkError, TimeoutError) as e:  # the device refused, or did not answer
+        _err(f"device: {e}")
+        return EXIT_REFUSED
     except KeyboardInterrupt:
         _err("interrupted; nothing written")
         return 130
