@@ -11,8 +11,9 @@ and as fast as the two processes can exchange messages.
 Power cuts (`Rig.power_cut`): at the cut the firmware process is killed (SIGKILL, no
 clean shutdown: what it had not written is lost, as on a board), the plant runs on alone
 with the motor unpowered and the armband loses its central; after the gap the firmware
-boots again from the same flash folder. Its clock starts at 0 again, like a board's
-ticks after power-on: the plant time of each power-on is in `RunResult.boots`.
+boots again from the same flash folder. Its clock and its encoder count start at 0
+again, like a board's ticks and PCNT counter after power-on (the plant keeps the tendon
+where it was): the plant time of each power-on is in `RunResult.boots`.
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ class Boot:
     t0_us: int  # plant time of the power-on: the firmware's clock reads 0 here
     console_start: int  # index of its first line in RunResult.console
     returncode: int | None = None  # -9: killed by a power cut
+    encoder0: int = 0  # plant encoder count at power-on: the board's counter starts at 0
 
 
 @dataclass
@@ -186,7 +188,8 @@ class Rig:
                 if conv is not None:
                     conversions.append((self._last_conversion_us(), t_wake, conv))
                 flags = (1 if conv is not None else 0) | (2 if self.plant.loadcell_silent else 0)
-                out = [REPLY.pack(0x52, t_wake - t0, self.plant.encoder_counts(),
+                enc = self.plant.encoder_counts() - power.boot.encoder0
+                out = [REPLY.pack(0x52, t_wake - t0, enc,
                                   1 if self.plant.button else 0, flags, conv or 0, len(events))]
                 for t_e, code, payload in events:
                     out.append(EVENT.pack(max(t_e - t0, 0), code, len(payload)))
@@ -232,7 +235,7 @@ class Rig:
         )
         os.close(fw_rx)
         os.close(fw_tx)
-        boot = Boot(t0_us, len(console))
+        boot = Boot(t0_us, len(console), encoder0=self.plant.encoder_counts())
         reader = threading.Thread(target=_pump, args=(proc.stdout, console), daemon=True)
         reader.start()
         return _Power(proc, rig_rx, rig_tx, reader, boot)
