@@ -306,10 +306,9 @@ def test_power_cut_with_the_tendon_retracted_keeps_the_plant_state(tmp_path, ima
     assert res.boots[1].t0_us == 3_600_000
 
 
-@pytest.mark.xfail(strict=True, reason="known gap, not fixed here: at power-on the firmware "
-                   "takes the tendon's position as home and tares the load cell under its "
-                   "tension, so a power cut with the hand held open leaves it held open")
 def test_power_cut_with_the_hand_held_open_lets_it_close_after_reboot(tmp_path, image):
+    """Boot homing: the tendon is driven out to the extended end stop before the encoder is
+    zeroed and the load cell tared, so the hand closes and later forces read true."""
     flash = _flash(tmp_path / "flash", image, None, PlantParams(), mode="button")
     rig = Rig(flash, Plant(PlantParams(), seed=5))
     rig.at(1.0, lambda r: setattr(r.plant, "button", True))
@@ -319,4 +318,5 @@ def test_power_cut_with_the_hand_held_open_lets_it_close_after_reboot(tmp_path, 
     assert x_at(res, 2.0e6) > 8.0
     tr = res.trace
     assert tr["hand_mm"][tr["t_us"] > 4.0e6].max() < 0.5  # the safe state: hand closed
+    assert any(" HOME extended end stop found" in ln for ln in res.boot_console(1))
 

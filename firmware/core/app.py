@@ -50,6 +50,14 @@ class App:
             board.COUNTS_PER_MM, cfg["stroke_mm"], cfg["control_hz"],
             cfg["kp"], cfg["ki"], cfg["kd"],
         )
+        # The encoder counts from wherever the tendon was at power-on: after a power cut
+        # with the hand held open that is not home. Homing drives the tendon out (the
+        # release direction, never retraction) until it rests on the extended end stop,
+        # and only then zeroes the encoder and tares the load cell on a slack tendon.
+        self.homing = bool(cfg["home_at_boot"])
+        self._home_counts = 0
+        self._home_still = None
+        self._home_start = None
         self.calib = None  # boot-time stroke calibration, while it runs (core.calibrate)
         if cfg["calibrate_at_boot"] and cfg["actuate"]:
             from core.calibrate import Calibration
@@ -284,6 +292,8 @@ class App:
         if not cell.ready():
             return
         raw = cell.read()
+        if self.homing:
+            return  # the tendon may still be under tension: no tare, no force yet
         if len(self._tare) < self.cfg["tare_samples"]:
             if isinstance(raw, int):
                 self._tare.append(raw)
@@ -349,10 +359,13 @@ class App:
         if streaming and self._last_frame is not None:  # link down: no EMG, whatever came last
             emg_age = ticks.diff(now, self._last_frame)
         emg_needed = self.mode == MODE_EMG and not button and self.calib is None
-        active = self.safety.check(
-            now, self.duty, speed, self.tendon.target - x, emg_age, emg_needed)
+        active = self.safety.check(  # homing drives into the end stop on purpose
+            now, 0 if self.homing else self.duty, speed, self.tendon.target - x, emg_age,
+            emg_needed)
         self._faults_changed(active, now)
-        if self.calib is not None:
+        if self.homing:
+            self.duty = self._home(now)
+        elif self.calib is not None:
             self.duty = self._calibrate(self.calib, now, x, button)
         elif self.safety.safe():
             self.armed = False
@@ -365,6 +378,33 @@ class App:
             self.tendon.set_fraction(target if self.armed and self.cfg["actuate"] else 0.0)
             self.duty = self.tendon.step(self.safety.max_duty())
         self.board.motor(self.duty)
+
+    def _home(self, now):
+        """Extend until the encoder has not moved for home_still_ms (the end stop) or
+        home_timeout_ms passed; then zero there and let the tare begin."""
+        counts = self.board.encoder()
+        if self._home_start is None:
+            self._home_start = now
+            self._home_still = now
+            self._home_counts = counts
+        if abs(counts - self._home_counts) > 1:
+            self._home_counts = counts
+            self._home_still = now
+        cfg = self.cfg
+        still = ticks.diff(now, self._home_still) >= cfg["home_still_ms"] * 1000
+        late = ticks.diff(now, self._home_start) >= cfg["home_timeout_ms"] * 1000
+        if not (still or late):
+            return -cfg["home_duty"]
+        self.homing = False
+        moved = (counts - self.tendon._zero) / self.tendon.counts_per_mm
+        self.tendon.zero_here(counts)
+        self._x_prev = 0.0
+        if late:
+            self.log.event("W", "HOME", "no end stop within %d ms; zeroed where it is" %
+                           cfg["home_timeout_ms"], now)
+        else:
+            self.log.event("I", "HOME", "extended end stop found %.1f mm out" % -moved, now)
+        return 0
 
     def _calibrate(self, cal, now, x, button):
         """Boot-time stroke calibration drives the motor until it ends; then the mode

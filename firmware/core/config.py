@@ -39,7 +39,11 @@ DEFAULTS = {
     "log_max_bytes": 65536,
     "myo_address": "",  # hex; empty: scan for the armband's control service
     "actuate": True,  # False: classify and report, motor off (EMG without the orthosis)
-    "stream_raw": False,  # also send every raw EMG payload to the host (recording)
+    "stream_raw": False,
+    "home_at_boot": True,  # find the extended end stop before anything else (see app)
+    "home_duty": 400,
+    "home_still_ms": 200,
+    "home_timeout_ms": 6000,  # also send every raw EMG payload to the host (recording)
 }
 
 CONFIG_FILE = "config.json"
