@@ -1,36 +1,13 @@
 """The application on a fake board: modes, bad input, faults, exceptions."""
 import os
 
-from fakeboard import FakeBoard
+from fakeboard import FakeBoard, cfg, fresh
 
 from core import faults, myo
 from core.app import MODE_BUTTON, MODE_EMG, App
-from core.config import DEFAULTS
 
-
-def _cfg(**kw):
-    cfg = dict(DEFAULTS)
-    cfg.update(kw)
-    return cfg
-
-
-def _fresh(name):
-    root = FakeBoard().ROOT + "/" + name
-    try:
-        os.mkdir(root)
-    except OSError:
-        pass
-    for sub in ("package", ""):
-        d = root + "/" + sub if sub else root
-        try:
-            for f in os.listdir(d):
-                try:
-                    os.remove(d + "/" + f)
-                except OSError:
-                    pass
-        except OSError:
-            pass
-    return root
+_cfg = cfg
+_fresh = fresh
 
 
 def _boot(app, board, ms=200):

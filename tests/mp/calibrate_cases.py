@@ -1,34 +1,16 @@
 """Boot-time stroke calibration (core.calibrate) on its own and in the app, on a fake
 board whose load cell reads a hand that stiffens as the tendon retracts."""
 import json
-import os
 
 import micropython
-from fakeboard import FakeBoard
+from fakeboard import FakeBoard, cfg, fresh
 
 from core import calibrate, faults, intent
 from core.app import MODE_EMG, App
 from core.config import DEFAULTS
 
-
-def _cfg(**kw):
-    cfg = dict(DEFAULTS)
-    cfg.update(kw)
-    return cfg
-
-
-def _fresh(name):
-    root = FakeBoard().ROOT + "/" + name
-    try:
-        os.mkdir(root)
-    except OSError:
-        pass
-    for f in os.listdir(root):
-        try:
-            os.remove(root + "/" + f)
-        except OSError:
-            pass
-    return root
+_cfg = cfg
+_fresh = fresh
 
 
 def _hand(b, n_per_mm, slack_mm=0.0):

@@ -151,3 +151,31 @@ def raises(exc, fn, *args):
     except exc:
         return True
     raise AssertionError("%s not raised" % exc.__name__)
+
+
+def cfg(**kw):
+    """The firmware's defaults with a test's changes."""
+    from core.config import DEFAULTS
+
+    c = dict(DEFAULTS)
+    c.update(kw)
+    return c
+
+
+def fresh(name):
+    """An empty flash folder for one test (its package/ emptied too)."""
+    root = FakeBoard().ROOT + "/" + name
+    try:
+        os.mkdir(root)
+    except OSError:
+        pass
+    for d in (root + "/package", root):
+        try:
+            for f in os.listdir(d):
+                try:
+                    os.remove(d + "/" + f)
+                except OSError:
+                    pass
+        except OSError:
+            pass
+    return root
