@@ -187,8 +187,10 @@ class Session:
         c.update(kw)
         return c
 
-    def _rig(self, screen: Screen, serial: SerialPort | None = None, **cfg) -> Rig:
-        install_emulated(self.image, self.flash, None, self._config(**cfg))
+    def _rig(self, screen: Screen, serial: SerialPort | None = None, *,
+             package: Path | None = None, **cfg) -> Rig:
+        """Install firmware, `package` (or keep the current one) and config; power on."""
+        install_emulated(self.image, self.flash, package, self._config(**cfg))
         self._boot += 1
         plant = Plant(self.plant_params, seed=self.seed * 100 + self._boot)
         src = SubjectSource(self.stream, screen, plant, STROKE_MM)
@@ -208,7 +210,7 @@ class Session:
         path = self.out / f"{name}.session.csv"
         path.unlink(missing_ok=True)
         out: list[RunResult] = []
-        total = protocol.GuidedRecorder(None, phases, path, {}).duration_s  # type: ignore[arg-type]
+        total = sum(p.seconds for p in phases)
         runner = threading.Thread(target=lambda: out.append(
             rig.run(PROTOCOL_START_US / 1e6 + total + 1.0)), daemon=True)
         runner.start()
@@ -258,36 +260,18 @@ class Session:
                  actuate: bool, unscored_s: float = 0.0) -> Trial:
         """A cued test on the device in EMG mode; scored from `unscored_s` into it."""
         screen = Screen()
-        install_emulated(self.image, self.flash, package, self._config(mode="emg"))
-        rig = self._rig_keep(screen, actuate=actuate)
+        rig = self._rig(screen, package=package, mode="emg", actuate=actuate)
         t0 = round(demo.BOOT_TO_STREAM_S * 1e6) + 1_000_000
         cue_at, lifted_at, end, _ = timeline(phases, t0)
         screen.cue_at, screen.lifted_at = cue_at, lifted_at
         res = rig.run(end / 1e6 + 0.5)
         return Trial(res, cue_at, t0 + round(unscored_s * 1e6))
 
-    def _rig_keep(self, screen: Screen, **cfg) -> Rig:
-        """A rig on the flash as it is (package installed), config updated."""
-        conf = json.loads((self.flash / "config.json").read_text())
-        conf.update(cfg)
-        (self.flash / "config.json").write_text(json.dumps(conf))
-        self._boot += 1
-        plant = Plant(self.plant_params, seed=self.seed * 100 + self._boot)
-        src = SubjectSource(self.stream, screen, plant, STROKE_MM)
-        rig = Rig(self.flash, plant, src, profile=self.profile)  # type: ignore[arg-type]
-        rig.effort = effort(screen)
-        return rig
-
     def pick_and_place(self, package: Path | None, attempts: int = 6, button: bool = False
                        ) -> dict:
         screen = Screen()
-        if package is not None:
-            install_emulated(self.image, self.flash, package, self._config(mode="emg"))
-            rig = self._rig_keep(screen, mode="emg", actuate=True)
-        else:
-            if not (self.flash / "config.json").exists():
-                install_emulated(self.image, self.flash, None, self._config(mode="button"))
-            rig = self._rig_keep(screen, mode="button", actuate=True)
+        rig = self._rig(screen, package=package, mode="emg" if package else "button",
+                        actuate=True)
         t0 = round(demo.BOOT_TO_STREAM_S * 1e6) + 1_000_000
         one = [(RELAX, 2.0, 0.0), (OPEN, 3.5, 0.6), (CLOSE, 2.5, 1.0), (CLOSE, 3.0, 1.0),
                (OPEN, 2.5, 1.0), (RELAX, 2.5, 0.3)]
