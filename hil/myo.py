@@ -115,6 +115,7 @@ class EmulatedMyo:
         self.corrupted = 0
         self.readvertise_us = 300_000
         self._adv_resume = 0
+        self._connecting: tuple[int, int, int] | None = None  # (requested, deadline, type)
 
     # faults ------------------------------------------------------------------------------
 
@@ -133,6 +134,7 @@ class EmulatedMyo:
         self._events.clear()
         self.scanning_until = None
         self._adv_resume = t_us + round(supervision_s * 1e6)
+        self._connecting = None  # its pending connection died with it
 
     def sleep(self, t_us: int) -> None:
         """The armband falls asleep: stops streaming, drops the link, stops advertising."""
@@ -171,14 +173,12 @@ class EmulatedMyo:
         elif op == OP_CONNECT:
             addr_type, timeout_ms = struct.unpack_from("<BI", payload)
             addr = payload[5:11]
-            if addr == ADDRESS and self.conn is None and self._advertising(t):
-                self.conn = self._next_conn
-                self._next_conn += 1
-                self._emit(t + 4 * HOP_US, PERIPHERAL_CONNECT,
-                           struct.pack("<HB", self.conn, 0) + ADDRESS)
-            else:  # nothing answered before the connect timeout
+            if addr != ADDRESS:  # another address: nothing ever answers
                 self._emit(t + timeout_ms * 1000, PERIPHERAL_DISCONNECT,
                            struct.pack("<HB", 0xFFFF, addr_type) + bytes(addr))
+            else:  # the radio keeps initiating until the armband advertises, or times out
+                self._connecting = (t, t + timeout_ms * 1000, addr_type)
+                self._try_connect(t)
         elif op == OP_DISCONNECT:
             (conn,) = struct.unpack_from("<H", payload)
             if conn == self.conn:
@@ -272,7 +272,25 @@ class EmulatedMyo:
         self._seq += 1
         heapq.heappush(self._events, (t, self._seq, code, payload))
 
+    def _try_connect(self, t: int) -> None:
+        """A pending connection completes at the first advertisement inside its window."""
+        if self._connecting is None:
+            return
+        t_req, deadline, addr_type = self._connecting
+        at = max(t_req, self._adv_resume)
+        if self.awake and self.conn is None and at <= min(t, deadline):
+            self._connecting = None
+            self.conn = self._next_conn
+            self._next_conn += 1
+            self._emit(at + 4 * HOP_US, PERIPHERAL_CONNECT,
+                       struct.pack("<HB", self.conn, 0) + ADDRESS)
+        elif t >= deadline:
+            self._connecting = None
+            self._emit(deadline, PERIPHERAL_DISCONNECT,
+                       struct.pack("<HB", 0xFFFF, addr_type) + ADDRESS)
+
     def events_until(self, t: int) -> list[tuple[int, int, bytes]]:
+        self._try_connect(t)
         self._advertise(t)
         self._stream(t)
         out = []

@@ -50,7 +50,12 @@ def native_arch(board: str) -> str:
 
 
 def build_image(board: str, out: Path, march: str | None = None) -> Path:
-    """Compile firmware/ for `board` into `out` (emptied first). Returns `out`."""
+    """Compile firmware/ for `board` into `out` (emptied first). Returns `out`.
+
+    Without line-number tables (mpy-cross -X no-source-lines): about 2 KB less heap for
+    the whole app, which the esp32 profile's 96 KiB needs. A traceback still names the
+    file and the function of every frame (only the line reads 1), and the firmware never
+    prints one while running: the loop logs repr(e) and carries on."""
     if board not in BOARDS:
         raise ValueError(f"unknown board {board!r}; choose one of {', '.join(BOARDS)}")
     if march is None:  # native/viper code must target the CPU that will run it
@@ -62,12 +67,16 @@ def build_image(board: str, out: Path, march: str | None = None) -> Path:
         for src in sorted((FIRMWARE / pkg).glob("*.py")):
             if not march and _is_native(src):
                 continue  # e.g. core/forest_viper: core/forest falls back to bytecode
-            compile_mpy(src, out / pkg / (src.stem + ".mpy"), march=march or None)
-    compile_mpy(FIRMWARE / "boards" / f"{board}.py", out / "board.mpy", march=march or None)
+            _compile(src, out / pkg / (src.stem + ".mpy"), march)
+    _compile(FIRMWARE / "boards" / f"{board}.py", out / "board.mpy", march)
     if board == "emu":  # the unix port has no radio: the emulator's bluetooth module
-        compile_mpy(EMU_BLUETOOTH, out / "bluetooth.mpy", march=march or None)
+        _compile(EMU_BLUETOOTH, out / "bluetooth.mpy", march)
     shutil.copy2(FIRMWARE / "main.py", out / "main.py")
     return out
+
+
+def _compile(src: Path, dst: Path, march: str) -> None:
+    compile_mpy(src, dst, march=march or None, source_lines=False)
 
 
 def install_emulated(

@@ -288,9 +288,10 @@ def test_myo_fault_releases_then_waits_for_settle_and_close(emg_rig, split, kind
 
 
 def test_reconnect_backoff_is_bounded_and_each_link_is_set_up_fully(emg_rig):
-    """Armband away for 20 s: the central keeps retrying, never more than 4 s apart, and
-    is back within one backoff period of the armband's return; every connection sets
-    never-sleep and the EMG mode, subscribes, reads the battery and vibrates once."""
+    """Armband away for 20 s: the central keeps retrying its armband directly, never more
+    than 4 s apart, and is back within one backoff period of the armband's return; every
+    connection sets never-sleep and the EMG mode, subscribes, reads the battery and
+    vibrates once."""
     rig = emg_rig()
     rig.at(5.0, lambda r: r.myo.sleep(r.plant.t_us))
     rig.at(25.0, lambda r: r.myo.wake(r.plant.t_us))
@@ -302,6 +303,7 @@ def test_reconnect_backoff_is_bounded_and_each_link_is_set_up_fully(emg_rig):
     assert len(back) == 2 and back[1] - 25000 <= 4000 + 2100 + 500
     assert rig.myo.vibrations == 2
     assert rig.myo.commands.count(bytes((0x09, 1, 1))) == 2
+    assert rig.myo.scans == 1  # reconnects go to this armband, never to a scan's first find
     assert any("battery 85%" in ln for ln in res.console)
 
 

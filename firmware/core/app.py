@@ -11,11 +11,12 @@ The loop never dies on an exception: it records it, goes safe and carries on.
 """
 import gc
 import struct
+import sys
 from array import array
 
 from micropython import const
 
-from core import config, faults, intent, link, modelpkg, myo, service, status, ticks
+from core import config, faults, intent, link, myo, status, ticks
 from core.features import RawEnvelope
 from core.log import EventLog
 from core.ringbuf import SLOT, PayloadRing
@@ -117,7 +118,12 @@ class App:
         self.log.event("W", faults.name(code), text, quiet=True)
 
     def _load_model(self):
+        # core.modelpkg (package checks, ~10 KB of bytecode) only runs here, once at boot:
+        # imported for the load and dropped after it, unless something else had it loaded
+        fresh = "core.modelpkg" not in sys.modules
         try:
+            from core import modelpkg
+
             score, manifest = modelpkg.load(self.board.ROOT, self.emg_mode)
             cfg = self.cfg
             l_open = manifest.get("l_open", cfg["l_open"])
@@ -127,11 +133,14 @@ class App:
             clf = intent.Classifier(score, manifest["open_index"])
             self.intent = intent.Intent(clf, window, l_open, l_close)
             self.model = manifest.get("model_id", "?")
-            self.manifest = manifest
+            # what MODEL_INFO reports, not the whole manifest (file list, self-test rows)
+            self.manifest = {k: manifest.get(k) for k in link.MODEL_INFO_KEYS}
             self.log.event("I", "MODEL", "loaded %s L_O=%d L_C=%d window=%d" % (
                 self.model, l_open, l_close, window))
         except Exception as e:  # ModelError, or a manifest with wrong types
             self._drop_model("model refused: %s; button only" % e)
+        if fresh:
+            _unload("core.modelpkg")
 
     def _drop_model(self, why):
         self.intent = None
@@ -206,6 +215,8 @@ class App:
         self.usb.send(link.LOG_LINE, line.encode())
 
     def _on_message(self, ln, typ, body, start, end):
+        from core import service  # imported at the first host message, not at boot
+
         service.handle(self, ln, typ, body, start, end)
 
     def set_mode(self, mode):
@@ -501,6 +512,15 @@ class App:
                            "overruns=%d" % (self.steps, self.frames, self.heap_peak,
                                             self.heap_hw, self.bad_payloads,
                                             self.overruns))
+
+
+def _unload(name):
+    """Forget a module imported for one job, so that its code can be collected."""
+    sys.modules.pop(name, None)
+    pkg, _, attr = name.rpartition(".")
+    parent = sys.modules.get(pkg)
+    if parent is not None and attr in parent.__dict__:
+        delattr(parent, attr)
 
 
 def _hex(b):

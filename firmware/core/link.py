@@ -51,6 +51,8 @@ R_DENIED = const(6)
 R_NOKEY = const(7)
 
 AUTHED = (CONFIG_SET, TENDON, MODE)
+MODEL_INFO_KEYS = ("model_id", "format", "l_open", "l_close", "median_window_s",
+                   "n_estimators")  # the manifest fields MODEL answers with (JSON)
 SECRET_FILE = "secret.bin"
 _HEAD = const(2)
 _AUTH_OVERHEAD = const(20)  # u32 counter + auth.MAC_LEN

@@ -65,8 +65,7 @@ def handle(app, ln, typ, body, start, end):
         ln.ack(typ)
     elif typ == link.MODEL_INFO:
         m = app.manifest or {}
-        summary = {k: m.get(k) for k in ("model_id", "format", "l_open", "l_close",
-                                          "median_window_s", "n_estimators")}
+        summary = {k: m.get(k) for k in link.MODEL_INFO_KEYS}
         ln.send(link.MODEL, json.dumps(summary).encode())
     elif typ == link.LOG_FETCH:
         offset = struct.unpack("<I", payload)[0]

@@ -278,3 +278,6 @@ class MyoCentral:
             if report is not None and not self._known:  # found by a scan, proven a Myo
                 self._on_address = None  # once per boot
                 report(bytes(self._addr))
+            # from now on this armband is the one: a reconnect goes to it directly, never
+            # to whichever Myo a scan finds first (another patient's, in a clinic)
+            self._known = True
