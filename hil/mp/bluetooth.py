@@ -45,10 +45,14 @@ def _attach(link):
     _link = link
 
 
-def _req(op, fmt, *args, tail=b""):
-    """One radio request; ENODEV (19) while inactive, as the real module raises."""
+def _need_active():
     if not _ble._active:
-        raise OSError(19)
+        raise OSError(19)  # ENODEV, as the real module does when inactive
+
+
+def _req(op, fmt, *args, tail=b""):
+    """One radio request: a packed head and the `tail` bytes."""
+    _need_active()
     _link.radio(op, struct.pack(fmt, *args) + bytes(tail))
 
 
@@ -147,6 +151,7 @@ class BLE:
     def gatts_register_services(self, services):
         """Handles as NimBLE assigns them: service, then each characteristic's declaration
         and value (and a CCCD after notify/indicate values)."""
+        _need_active()
         layout = bytearray()
         out = []
         h = self._next_handle
@@ -173,6 +178,7 @@ class BLE:
         self._values[value_handle] = bytes(data)
 
     def gatts_notify(self, conn_handle, value_handle, data=None):
+        _need_active()
         if data is None:
             data = self._values[value_handle]
         _req(_OP_GATTS_NOTIFY, "<HH", conn_handle, value_handle, tail=data)
