@@ -14,6 +14,7 @@ the object, closed on it and held it, then let it go), never from labels.
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
 import sys
 import threading
@@ -361,10 +362,9 @@ class PickPlace:
             self.reason = why
 
     def _offer(self, rig: Rig) -> None:
-        if not rig.plant.grasp_object(OBJECT_MM + CLEARANCE_MM) and self._ok:
+        if rig.plant.hand_mm < OBJECT_MM + CLEARANCE_MM:
             self._fail("hand not open wide enough to take the object")
         else:
-            rig.plant.release_object()
             rig.plant.grasp_object(OBJECT_MM)
 
     def _check_hold(self, rig: Rig) -> None:
@@ -384,15 +384,18 @@ class PickPlace:
         rig.plant.release_object()
 
 
+_CODES = {"relax": RELAX, "open": OPEN, "close": CLOSE}
+
+
 def _cue_from(rec: protocol.GuidedRecorder, phases, t: int) -> int:
-    if not rec.starts:
+    """The cue the recorder's schedule shows at device time t (relax outside it)."""
+    starts = rec.starts
+    if not starts or t < starts[0]:
         return RELAX
-    codes = {"relax": RELAX, "open": OPEN, "close": CLOSE}
-    k = int(np.searchsorted(np.array(rec.starts), t, side="right") - 1)
-    end = rec.starts[-1] + round(phases[-1].seconds * 1e6)
-    if k < 0 or t >= end:
+    k = bisect.bisect_right(starts, t) - 1
+    if t >= starts[-1] + round(phases[-1].seconds * 1e6):
         return RELAX
-    return codes[phases[k].instruction]
+    return _CODES[phases[k].instruction]
 
 
 def _spasticity(s: SubjectParams) -> float:

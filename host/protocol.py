@@ -18,9 +18,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from host import labels as lb
 from host.devlink import DeviceLink
+from host.firmware import use_firmware
 from host.session import SessionWriter
+
+use_firmware()
+from core import myo  # noqa: E402  (the firmware's own payload decoding)
 
 TICKS = 1 << 30  # device ticks_us period
 SAMPLE_US = 5_000  # 200 Hz raw: the two samples of a notification are 5 ms apart
@@ -168,8 +171,9 @@ class GuidedRecorder:
                     assert end is not None
                     if t >= end + SAMPLE_US:
                         break
-                    first = [b - 256 if b > 127 else b for b in payload[:8]]
-                    second = [b - 256 if b > 127 else b for b in payload[8:16]]
+                    first, second = [0] * 8, [0] * 8
+                    if myo.decode_raw(payload, len(payload), first, second):
+                        continue  # the device forwards only payloads it decoded
                     for ts, row in ((t - SAMPLE_US, first), (t, second)):
                         if ts < t0 or ts >= end:
                             continue
@@ -212,14 +216,3 @@ class GuidedRecorder:
         else:
             w.append(t / 1e6, row, instruction)
         self.rows += 1
-
-
-def expected_labels(phases: tuple[Phase, ...]) -> list[str]:
-    """The device-state sequence Table I expects, phase by phase (for documentation)."""
-    out = []
-    target = 0.0
-    for p in phases:
-        if p.tendon is not None:
-            target = p.tendon
-        out.append(lb.DEVICE_NAMES[lb.RETRACTING if target else lb.EXTENDED])
-    return out

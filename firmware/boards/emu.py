@@ -8,12 +8,12 @@ import struct
 
 from micropython import const
 
+from core import ticks
 from drivers.hx711 import HX711
 
 _SYNC = const(0x53)
 _REPLY = const(0x52)
 _MASK = const(0x3FFFFFFF)
-_HALF = const(0x20000000)
 _REPLY_HEAD = "<BQiBBiH"
 _REPLY_HEAD_LEN = const(21)
 _SYNC_HEAD = const(14)  # u8 tag, u64 t_wake, i16 duty, u8 led, u16 n_req
@@ -94,7 +94,7 @@ class Board:
         return self._t & _MASK
 
     def sleep_until(self, t):
-        d = ((t - (self._t & _MASK) + _HALF) & _MASK) - _HALF
+        d = ticks.diff(t, self._t & _MASK)
         self._sync(self._t + (d if d > 0 else 0))
 
     # actuators and sensors ------------------------------------------------------------
