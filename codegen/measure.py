@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from codegen.errors import CodegenError
-from codegen.mpy import compile_mpy, find_tool, mpy_cross_version
+from codegen.mpy import compile_mpy, find_tool, is_native, mpy_cross_version
 
 FIRMWARE = Path(__file__).resolve().parent.parent / "firmware"
 CACHE = Path(tempfile.gettempdir()) / "orthosis-mpy-cache"
@@ -179,7 +179,7 @@ def firmware_modules(names: Sequence[str], march: str | None = None) -> dict[str
     for name in names:
         src = FIRMWARE / name
         text = src.read_bytes()
-        native = b"@micropython.viper" in text or b"@micropython.native" in text
+        native = is_native(text)
         if native and march is None:
             continue  # no native emitter for this interpreter: core.forest falls back
         salt = f"{mpy_cross_version()} {march if native else ''}".encode()

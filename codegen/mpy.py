@@ -105,3 +105,10 @@ def compile_mpy(src: Path, dst: Path, march: str | None = None, heap: str | None
         if not (auto and failed_oom) or (size or 0) >= MAX_AUTO_HEAP:
             raise _failure(src, used, res)
         size = 2 * (size or MPY_CROSS_DEFAULT_HEAP)
+
+
+def is_native(source: bytes | str) -> bool:
+    """Whether module source uses the native or viper emitter (needs a -march)."""
+    if isinstance(source, str):
+        source = source.encode()
+    return b"@micropython.viper" in source or b"@micropython.native" in source

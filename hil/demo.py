@@ -19,7 +19,7 @@ from codegen.export import export_forest, host_score
 from hil.emg_source import Replay
 from hil.plant import Plant, PlantParams
 from hil.rig import Rig, RunResult
-from host import metrics, train
+from host import cli, metrics, train
 from host.datasets import (
     MYO_READINGS_FIST,
     MYO_READINGS_REST,
@@ -35,7 +35,7 @@ from host.firmware import use_firmware
 from host.flash import build_image, install_emulated
 
 use_firmware()
-from core import config, features, intent  # noqa: E402
+from core import config, intent, myo  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "myo-readings"
 BOOT_TO_STREAM_S = 1.0  # boot, scan, connect, configure the armband: ~0.4 s, with margin
@@ -62,14 +62,10 @@ def split_session(folder: Path, train_share: float = 0.5) -> Split:
 
 
 def manifest_extra() -> dict:
-    """Feature spec and control parameters the package carries to the device."""
+    """Feature spec and control parameters the package carries to the device: the
+    workbench's own, with the firmware's default thresholds."""
     cfg = config.DEFAULTS
-    return {
-        "features": {"emg_mode": 0x03, "rate_hz": 50, "channels": list(range(8)),
-                     "envelope_window": features.DEFAULT_WINDOW},
-        "l_open": cfg["l_open"], "l_close": cfg["l_close"],
-        "median_window_s": cfg["median_window_s"],
-    }
+    return cli.manifest_extra(myo.EMG_RAW, cfg["l_open"], cfg["l_close"])
 
 
 def device_config(plant: PlantParams, stroke_mm: float) -> dict:

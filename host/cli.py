@@ -235,16 +235,18 @@ def _frames(sessions: Sequence[se.Session], scheme: str) -> list[ev.SessionFrame
 
 
 def manifest_extra(emg_mode: int, l_open: int, l_close: int,
-                   training: dict[str, Any]) -> dict[str, Any]:
+                   training: dict[str, Any] | None = None) -> dict[str, Any]:
     """Feature spec, control parameters and provenance the package carries to the device."""
-    return {
+    extra: dict[str, Any] = {
         "features": {"emg_mode": emg_mode, "rate_hz": ev.FRAME_HZ,
                      "channels": list(range(features.CHANNELS)),
                      "envelope_window": features.DEFAULT_WINDOW},
         "l_open": int(l_open), "l_close": int(l_close),
         "median_window_s": config.DEFAULTS["median_window_s"],
-        "training": training,
     }
+    if training is not None:
+        extra["training"] = training
+    return extra
 
 
 def _model_id(sessions: Sequence[se.Session], tr: Any) -> str:
@@ -505,7 +507,8 @@ def parser() -> argparse.ArgumentParser:
         description="Host training workbench for the EMG hand orthosis: import sessions, "
                     "train a model with thresholds, evaluate it, report figures and tables.",
         epilog="exit codes:" + EXIT_CODES)
-    ap.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    ap.add_argument("-q", "--quiet", action="store_true",
+                    help="no progress bars, no cue display")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser(

@@ -87,11 +87,8 @@ def _record_myo(args: argparse.Namespace, phases: tuple[protocol.Phase, ...]) ->
     from host.session import SessionWriter
 
     total = sum(p.seconds for p in phases)
-    starts, acc = [], 0.0
-    for p in phases:
-        starts.append(acc)
-        acc += p.seconds
-    t0 = time.monotonic()
+    starts = protocol.phase_starts(phases)
+    t0 = time.monotonic()  # the screen's clock, and the one record_myo stamps rows with
     out: list = []
     worker = threading.Thread(target=lambda: out.append(
         record_myo(args.myo, seconds=total)), daemon=True)
@@ -99,7 +96,7 @@ def _record_myo(args: argparse.Namespace, phases: tuple[protocol.Phase, ...]) ->
     screen = None if args.quiet else protocol.text_screen()
     while worker.is_alive():
         el = time.monotonic() - t0
-        k = max(0, sum(1 for s in starts if s <= el) - 1)
+        k = protocol.phase_at(starts, el)
         if screen is not None and el < total:
             screen(phases[k].instruction, phases[k].note, starts[k] + phases[k].seconds - el,
                    el / total)
@@ -107,11 +104,9 @@ def _record_myo(args: argparse.Namespace, phases: tuple[protocol.Phase, ...]) ->
     rec = out[0]
     meta = {**_meta(args), "emg_mode": rec.emg_mode, "rate_hz": rec.rate_hz,
             "firmware_version": ".".join(map(str, rec.firmware)), "protocol": "cues"}
-    base = rec.arrival_s[0] if rec.arrival_s else 0.0
     with SessionWriter(args.out, meta) as w:
-        for i, row in enumerate(rec.emg.tolist()):
-            ta = rec.arrival_s[min(i // 2, len(rec.arrival_s) - 1)] - base
-            k = max(0, sum(1 for s in starts if s <= ta) - 1)
+        for i, row in enumerate(rec.emg.tolist()):  # labelled with the cue shown on arrival
+            k = protocol.phase_at(starts, rec.arrival_s[i] - t0)
             w.append(i / rec.rate_hz, row, phases[k].instruction)
     print(f"\nwrote {args.out} ({len(rec.emg)} samples, {rec.bad_payloads} bad payloads)")
     return 0
@@ -176,8 +171,7 @@ def add_commands(sub: Any, fmt: type, epilog: str) -> None:
     p.add_argument("--arm", default="right")
     p.add_argument("--armband-orientation", default="LED towards the back of the hand")
     p.add_argument("--force", action="store_true", help="replace an existing file")
-    p.add_argument("--quiet", action="store_true", help="no cue display")
-    p.set_defaults(func=cmd_record)
+    p.set_defaults(func=cmd_record)  # `orthosis -q record ...`: no cue display
 
     p = sub.add_parser("deploy", formatter_class=fmt, epilog=epilog,
                        help="train, build, install the model and start EMG control",

@@ -30,7 +30,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from codegen.measure import unix_march
-from codegen.mpy import compile_mpy, find_tool
+from codegen.mpy import compile_mpy, find_tool, is_native
 from host.firmware import use_firmware
 
 use_firmware()
@@ -65,7 +65,7 @@ def build_image(board: str, out: Path, march: str | None = None) -> Path:
     out.mkdir(parents=True)
     for pkg in ("core", "drivers"):
         for src in sorted((FIRMWARE / pkg).glob("*.py")):
-            if not march and _is_native(src):
+            if not march and is_native(src.read_bytes()):
                 continue  # e.g. core/forest_viper: core/forest falls back to bytecode
             _compile(src, out / pkg / (src.stem + ".mpy"), march)
     _compile(FIRMWARE / "boards" / f"{board}.py", out / "board.mpy", march)
@@ -108,11 +108,6 @@ def install_emulated(
 
 def flash_bytes(flash: Path) -> int:
     return sum(p.stat().st_size for p in flash.rglob("*") if p.is_file())
-
-
-def _is_native(src: Path) -> bool:
-    text = src.read_text()
-    return "@micropython.viper" in text or "@micropython.native" in text
 
 
 class FlashError(RuntimeError):

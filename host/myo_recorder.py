@@ -29,7 +29,7 @@ class MyoRecording:
     firmware: tuple[int, int, int, int]
     battery: int
     bad_payloads: int
-    arrival_s: list[float] = field(default_factory=list)  # per notification, host clock
+    arrival_s: list[float] = field(default_factory=list)  # per row: time.monotonic() it came
 
 
 async def _record(address: str, emg_mode: int, seconds: float, backend: type | None
@@ -44,18 +44,20 @@ async def _record(address: str, emg_mode: int, seconds: float, backend: type | N
 
     def on_emg(_char: object, data: bytearray) -> None:
         nonlocal bad
-        arrivals.append(loop.time())
+        now = loop.time()
         if emg_mode == myo.EMG_RAW:
             if myo.decode_raw(data, len(data), first, second):
                 bad += 1
                 return
             rows.append(list(first))
             rows.append(list(second))
+            arrivals.extend((now, now))
         else:
             if myo.decode_filtered(data, len(data), first):
                 bad += 1
                 return
             rows.append(list(first))
+            arrivals.append(now)
 
     async with BleakClient(address, backend=backend) as client:
         fw = await client.read_gatt_char(uuid(myo.FIRMWARE_CHAR))

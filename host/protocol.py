@@ -10,6 +10,7 @@ so a slow host shifts nothing, and the same code runs against the emulator.
 
 from __future__ import annotations
 
+import bisect
 import queue
 import sys
 import time
@@ -57,6 +58,20 @@ def cues_only(cycles: int = 2, scale: float = 1.0) -> tuple[Phase, ...]:
     one = (Phase("relax", 5.0 * scale), Phase("open", 5.0 * scale),
            Phase("relax", 5.0 * scale), Phase("close", 5.0 * scale))
     return one * cycles + (Phase("relax", 2.5 * scale),)
+
+
+def phase_starts(phases: tuple[Phase, ...]) -> list[float]:
+    """Each phase's start, in seconds from the protocol's start."""
+    out, acc = [], 0.0
+    for p in phases:
+        out.append(acc)
+        acc += p.seconds
+    return out
+
+
+def phase_at(starts: list[float], t: float) -> int:
+    """Index of the phase running t seconds in (the first before it starts)."""
+    return max(0, bisect.bisect_right(starts, t) - 1)
 
 
 def text_screen(stream=sys.stderr) -> Callable[[str, str, float, float], None]:

@@ -8,8 +8,9 @@ from dataclasses import dataclass
 import numpy as np
 from sklearn.ensemble import RandomForestClassifier
 
+from host import evaluate as ev
 from host import metrics
-from host.datasets import EMG_MODE_RAW, Recording
+from host.datasets import Recording
 from host.firmware import use_firmware
 
 use_firmware()
@@ -27,13 +28,7 @@ class Frames:
 def frames(rec: Recording, window: int = features.DEFAULT_WINDOW) -> Frames:
     """The device's 50 Hz feature frames for a recording, each labelled by the intent at
     the sample that completed it (plain open / relax+close labelling)."""
-    if rec.emg_mode == EMG_MODE_RAW:
-        rows, last = features.raw_to_frames(rec.emg.tolist(), window)
-        idx = np.asarray(last, dtype=int)
-        X = np.asarray(rows, dtype=np.int64).reshape(-1, features.CHANNELS)
-    else:
-        idx = np.arange(len(rec))
-        X = rec.emg.astype(np.int64)
+    X, idx = ev.recording_frames(rec, window)
     y = metrics.intent_to_label(rec.intent[idx])
     return Frames(X=X, y=y, t_s=rec.t_s[idx], emg_mode=rec.emg_mode)
 

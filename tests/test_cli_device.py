@@ -30,8 +30,8 @@ def test_provision_record_deploy(tmp_path, make_flash):
     assert cli.main(["provision", "--port", port.path, "--key-file", str(key)]) == 0
     assert key.stat().st_mode & 0o077 == 0  # the secret is the owner's only
     out = tmp_path / "s.session.csv"
-    rc = cli.main(["record", "--port", port.path, "--key-file", str(key), "--out", str(out),
-                   "--scale", "0.6", "--quiet", "--subject", "C"])
+    rc = cli.main(["-q", "record", "--port", port.path, "--key-file", str(key), "--out",
+                   str(out), "--scale", "0.6", "--subject", "C"])
     assert rc == 0
     s = sess.read_session(out)
     assert s.has_device and s.meta["subject"] == "C"
@@ -39,8 +39,8 @@ def test_provision_record_deploy(tmp_path, make_flash):
     # without the key nothing that moves the tendon can be done
     other = tmp_path / "other.key"
     other.write_bytes(bytes(32))
-    assert cli.main(["record", "--port", port.path, "--key-file", str(other), "--out",
-                     str(tmp_path / "x.session.csv"), "--quiet"]) == 4
+    assert cli.main(["-q", "record", "--port", port.path, "--key-file", str(other), "--out",
+                     str(tmp_path / "x.session.csv")]) == 4
     runner.join(timeout=120)
     assert cli.main(["deploy", str(out), "--out", str(tmp_path / "model"), "--flash",
                      str(flash)]) == 0

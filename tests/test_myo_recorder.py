@@ -36,3 +36,4 @@ def test_corrupt_notifications_are_counted_not_recorded(split):
     assert got.bad_payloads > 10
     assert got.bad_payloads == armband.corrupted
     assert len(got.emg) % 2 == 0
+    assert len(got.arrival_s) == len(got.emg)  # bad payloads shift no later row's time
