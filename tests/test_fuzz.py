@@ -60,7 +60,7 @@ def test_link_rejects_forged_messages(bodies: list[bytes]) -> None:
     """Random bodies, well framed: authenticated types never get through without the
     key, everything else is answered or refused, nothing raises."""
     sink = _Sink()
-    state = link.Auth("/nonexistent-root", b"\x00" * 8)
+    state = link.Auth("/nonexistent-root")
     state.hmac = auth.Hmac(b"k" * 32)
     ln = link.Link("usb", sink.write, state, sink.handler, usb=True)
     out = bytearray(frames.MAX_WIRE + 1)

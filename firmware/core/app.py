@@ -45,7 +45,8 @@ class App:
         self.info = 0  # non-safety faults seen (sticky, for telemetry)
         if cfg_error:
             self._note(faults.CONFIG, cfg_error)
-        self.period = 1000000 // cfg["control_hz"]
+        self._hz = cfg["control_hz"]  # fixed at boot, like the period and the PID's dt
+        self.period = 1000000 // self._hz
         self.safety = Safety(cfg)
         self.tendon = Tendon(
             board.COUNTS_PER_MM, cfg["stroke_mm"], cfg["control_hz"],
@@ -83,13 +84,12 @@ class App:
         if self.mode == MODE_EMG and self.intent is None:
             self.mode = MODE_BUTTON
         self.tel = Telemetry()
-        self.auth = link.Auth(board.ROOT, board.DEVICE_ID)
+        self.auth = link.Auth(board.ROOT)
         self.usb = link.Link("usb", board.serial_write, self.auth, self._on_message, True)
         self.log.tap = self._log_to_host
         self._rx = bytearray(64)
         self._raw_msg = bytearray(20)
         self.myo = None
-        self.myo_state = 0
         self.ble_server = None
         self.ble = None
         self.duty = 0
@@ -166,7 +166,7 @@ class App:
             bt, ble = self.board.ble()
             addr = self.cfg["myo_address"]
             self.myo = MyoCentral(bt, ble, self.emg_mode, self._on_notify, self.board.ticks_us,
-                                  ticks.diff, self._myo_log,
+                                  self._myo_log,
                                   bytes.fromhex(addr) if addr else None,
                                   on_address=self._remember_myo)
             ble.irq(self._ble_irq)
@@ -178,7 +178,7 @@ class App:
         try:
             from drivers.ble_link import BleLink
 
-            self.ble_server = BleLink(bt, ble, "orthosis-%s" % _hex(self.board.DEVICE_ID[-2:]),
+            self.ble_server = BleLink(bt, ble, "orthosis-%s" % self.board.DEVICE_ID[-2:].hex(),
                                       self._myo_log)
             self.ble = link.Link("ble", self.ble_server.write, self.auth, self._on_message,
                                  False)
@@ -198,7 +198,7 @@ class App:
 
     def _remember_myo(self, addr):
         """The armband a scan found streams: connect to it directly from now on."""
-        text = _hex(addr)
+        text = addr.hex()
         if text == self.cfg["myo_address"]:
             return
         self.cfg["myo_address"] = text
@@ -254,29 +254,29 @@ class App:
             n = ring.get(slot)
             if n < 0:
                 return
-            char = ring.char
             t = ring.t
-            if self.envelope is not None:
+            env = self.envelope
+            if env is not None:
                 err = myo.decode_raw(slot, n, self._s1, self._s2)
-                if not err and self.cfg["stream_raw"]:
-                    struct.pack_into("<I", self._raw_msg, 0, t)
-                    self._raw_msg[4:20] = slot[:16]
-                    self.usb.send(link.RAW_EMG, self._raw_msg)
-                if not err:
-                    if self.envelope.push(self._s1):
-                        self._frame(self.envelope.frame, t)
-                    if self.envelope.push(self._s2):
-                        self._frame(self.envelope.frame, t)
             else:
                 err = myo.decode_filtered(slot, n, self._s1)
-                if not err:
-                    self._frame(self._s1, t)
             if err:
                 self.bad_payloads += 1
                 self._note(faults.BAD_PAYLOAD, "char %d: %d bytes (%s), dropped" % (
-                    char, n, "truncated" if err == myo.TRUNCATED else "oversize"))
-            else:
-                self._last_frame = t
+                    ring.char, n, "truncated" if err == myo.TRUNCATED else "oversize"))
+                continue
+            self._last_frame = t
+            if env is None:
+                self._frame(self._s1, t)
+                continue
+            if self.cfg["stream_raw"]:
+                struct.pack_into("<I", self._raw_msg, 0, t)
+                self._raw_msg[4:20] = slot[:16]
+                self.usb.send(link.RAW_EMG, self._raw_msg)
+            if env.push(self._s1):
+                self._frame(env.frame, t)
+            if env.push(self._s2):
+                self._frame(env.frame, t)
 
     def _frame(self, features, t):
         self.frames += 1
@@ -293,10 +293,10 @@ class App:
             self.tendon.x, self.safety.force, self.duty,
             self.auth.rejected, self.usb.decoder.bad, features,
         )
-        self.usb.send(link.TELEMETRY, rec)
+        wire = self.usb.send(link.TELEMETRY, rec)
         server = self.ble_server
-        if self.ble is not None and server is not None and server.secure:
-            self.ble.send(link.TELEMETRY, rec)
+        if server is not None and server.secure:  # the same frame: encode it once
+            server.write(wire)
 
     def _read_loadcell(self, now):
         cell = self.board.loadcell
@@ -355,13 +355,14 @@ class App:
     def step(self, now):
         self._poll_link()
         if self.myo is not None:
-            self.myo_state = self.myo.poll(now)
+            self.myo.poll(now)
         if self.ble_server is not None:
             self.ble_server.poll()
         self._drain()
         self._read_loadcell(now)
-        x = self.tendon.measure(self.board.encoder())
-        speed = (x - self._x_prev) * self.cfg["control_hz"]
+        counts = self.board.encoder()
+        x = self.tendon.measure(counts)
+        speed = (x - self._x_prev) * self._hz
         self._x_prev = x
         button = self._read_button()
         target = self._target(button)
@@ -375,7 +376,7 @@ class App:
             emg_needed)
         self._faults_changed(active, now)
         if self.homing:
-            self.duty = self._home(now)
+            self.duty = self._home(now, counts, x)
         elif self.calib is not None:
             self.duty = self._calibrate(self.calib, now, x, button)
         elif self.safety.safe():
@@ -390,10 +391,9 @@ class App:
             self.duty = self.tendon.step(self.safety.max_duty())
         self.board.motor(self.duty)
 
-    def _home(self, now):
+    def _home(self, now, counts, x):
         """Extend until the encoder has not moved for home_still_ms (the end stop) or
         home_timeout_ms passed; then zero there and let the tare begin."""
-        counts = self.board.encoder()
         if self._home_start is None:
             self._home_start = now
             self._home_still = now
@@ -407,14 +407,13 @@ class App:
         if not (still or late):
             return -cfg["home_duty"]
         self.homing = False
-        moved = (counts - self.tendon._zero) / self.tendon.counts_per_mm
         self.tendon.zero_here(counts)
         self._x_prev = 0.0
         if late:
             self.log.event("W", "HOME", "no end stop within %d ms; zeroed where it is" %
                            cfg["home_timeout_ms"], now)
         else:
-            self.log.event("I", "HOME", "extended end stop found %.1f mm out" % -moved, now)
+            self.log.event("I", "HOME", "extended end stop found %.1f mm out" % -x, now)
         return 0
 
     def _calibrate(self, cal, now, x, button):
@@ -437,8 +436,7 @@ class App:
         if ticks.diff(now, self._safe_since) > self.cfg["release_ms"] * 1000:
             self.tendon.pid.reset(self.tendon.x)
             return 0
-        duty = self.tendon.step(0)
-        return duty if duty < 0 else 0
+        return self.tendon.step(0)  # max_duty 0: only ever extends
 
     def _faults_changed(self, active, now):
         prev = self._active_prev
@@ -521,10 +519,6 @@ def _unload(name):
     parent = sys.modules.get(pkg)
     if parent is not None and attr in parent.__dict__:
         delattr(parent, attr)
-
-
-def _hex(b):
-    return "".join("%02x" % x for x in b)
 
 
 def run(board):

@@ -1,4 +1,6 @@
-"""Device configuration: defaults, overridden by the model package, then by config.json.
+"""Device configuration: these defaults, overridden by config.json. (The model package's
+thresholds and filter window, when it carries them, win over both: they were chosen with
+the model.)
 
 config.json is written at calibration/setup (stroke, load cell scale, clinician
 overrides). A missing file means defaults; an unreadable one means defaults plus a
@@ -39,21 +41,19 @@ DEFAULTS = {
     "log_max_bytes": 65536,
     "myo_address": "",  # hex; empty: scan for the armband's control service
     "actuate": True,  # False: classify and report, motor off (EMG without the orthosis)
-    "stream_raw": False,
+    "stream_raw": False,  # also send every raw EMG payload to the host (recording)
     "home_at_boot": True,  # find the extended end stop before anything else (see app)
     "home_duty": 400,
     "home_still_ms": 200,
-    "home_timeout_ms": 6000,  # also send every raw EMG payload to the host (recording)
+    "home_timeout_ms": 6000,
 }
 
 CONFIG_FILE = "config.json"
 
 
-def load(root, overrides=None):
+def load(root):
     """Returns (cfg, error). error is None or a short text for the event log."""
     cfg = dict(DEFAULTS)
-    if overrides:
-        _merge(cfg, overrides)
     error = None
     try:
         with open(_join(root, CONFIG_FILE)) as f:

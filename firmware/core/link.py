@@ -20,6 +20,7 @@ import struct
 from micropython import const
 
 from core import auth, frames
+from core.config import _join
 
 VERSION = const(1)
 
@@ -61,9 +62,8 @@ _AUTH_OVERHEAD = const(20)  # u32 counter + auth.MAC_LEN
 class Auth:
     """Device-wide authentication state, shared by every transport."""
 
-    def __init__(self, root, device_id):
-        self.root = root
-        self.device_id = device_id
+    def __init__(self, root):
+        self._path = _join(root, SECRET_FILE)
         self.nonce = os.urandom(auth.NONCE_LEN)
         self.last = 0
         self.hmac = None
@@ -71,14 +71,11 @@ class Auth:
         self.replayed = 0
         self.malformed = 0
         try:
-            with open(self._path(), "rb") as f:
+            with open(self._path, "rb") as f:
                 key = f.read()
             self.hmac = auth.Hmac(key)
         except (OSError, ValueError):
             pass  # not provisioned: nothing that moves the motor is accepted
-
-    def _path(self):
-        return SECRET_FILE if self.root in ("", ".") else self.root.rstrip("/") + "/" + SECRET_FILE
 
     @property
     def rejected(self):
@@ -86,11 +83,11 @@ class Auth:
 
     def provision(self, key):
         self.hmac = auth.Hmac(key)  # validates the length before anything is written
-        with open(self._path(), "wb") as f:
+        with open(self._path, "wb") as f:
             f.write(key)
         self.last = 0
 
-    def check(self, typ, body, n):
+    def check(self, body, n):
         """Verify an authenticated body; returns (reason, inner_start, inner_end)."""
         if n < _HEAD + _AUTH_OVERHEAD:
             self.malformed += 1
@@ -142,7 +139,7 @@ class Link:
             return
         start, end = _HEAD, n
         if typ in AUTHED or (typ == PROVISION and self.auth.hmac is not None):
-            reason, start, end = self.auth.check(typ, body, n)
+            reason, start, end = self.auth.check(body, n)
             if reason:
                 self.nak(typ, reason)
                 return
@@ -156,17 +153,20 @@ class Link:
             self.auth.malformed += 1
             self.nak(typ, R_MALFORMED)
 
-    def send(self, typ, payload, n=None):
-        if n is None:
-            n = len(payload)
+    def send(self, typ, payload):
+        """Frame and write one message (a payload beyond one frame is cut). Returns the
+        wire bytes, valid until the next send: another transport may write them too."""
+        n = len(payload)
         if n > frames.MAX_BODY - _HEAD:
             n = frames.MAX_BODY - _HEAD
+            payload = payload[:n]
         tx = self._tx
         tx[0] = VERSION
         tx[1] = typ
-        tx[_HEAD:_HEAD + n] = payload[:n] if n < len(payload) else payload
-        w = frames.encode(tx, _HEAD + n, self._wire)
-        self._write(memoryview(self._wire)[:w])
+        tx[_HEAD:_HEAD + n] = payload
+        wire = memoryview(self._wire)[:frames.encode(tx, _HEAD + n, self._wire)]
+        self._write(wire)
+        return wire
 
     def nak(self, typ, reason):
         self.send(NAK, bytes((typ, reason)))

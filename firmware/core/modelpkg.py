@@ -52,10 +52,6 @@ def _sha256(path, buf):
     return h.digest(), size
 
 
-def _hex(digest):
-    return "".join("%02x" % b for b in digest)
-
-
 def _exists(path):
     try:
         os.stat(path)
@@ -117,7 +113,7 @@ def verify(folder):
             digest, size = _sha256(_join(folder, name), buf)
         except OSError:
             raise ModelError("missing %s" % name)
-        if size != meta.get("bytes") or _hex(digest) != meta.get("sha256"):
+        if size != meta.get("bytes") or digest.hex() != meta.get("sha256"):
             raise ModelError("%s fails its checksum" % name)
     return manifest
 

@@ -66,6 +66,3 @@ class PayloadRing:
         self._tail = (i + 1) % self._n
         self._count -= 1
         return n
-
-    def clear(self):
-        self._head = self._tail = self._count = 0

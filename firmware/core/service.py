@@ -5,10 +5,8 @@ import json
 import struct
 
 from core import config, link
+from core.app import MODE_EMG, MODE_HOST
 from core.log import LOG_FILE
-
-_MODES = ("emg", "button", "host")
-_LIVE = ("l_open", "l_close")  # applied at once; the rest at the next boot
 
 
 def handle(app, ln, typ, body, start, end):
@@ -42,7 +40,7 @@ def handle(app, ln, typ, body, start, end):
         ln.ack(typ)
     elif typ == link.MODE:
         want = payload[0] if len(payload) == 1 else 255
-        if want >= len(_MODES) or (want == 0 and app.intent is None):
+        if want > MODE_HOST or (want == MODE_EMG and app.intent is None):
             ln.nak(typ, link.R_DENIED)
             return
         app.set_mode(want)
@@ -52,7 +50,7 @@ def handle(app, ln, typ, body, start, end):
         # start on the device's clock, whatever the host's latency]
         if len(payload) not in (2, 6):
             raise ValueError("tendon target is u16 permille [+ u32 tick]")
-        if app.mode != 2 or app.safety.safe():  # a fault holds the tendon released
+        if app.mode != MODE_HOST or app.safety.safe():  # a fault holds the tendon released
             ln.nak(typ, link.R_DENIED)
             return
         target = min(struct.unpack_from("<H", payload)[0], 1000) / 1000.0
@@ -64,8 +62,7 @@ def handle(app, ln, typ, body, start, end):
             app.host_fraction = target
         ln.ack(typ)
     elif typ == link.MODEL_INFO:
-        m = app.manifest or {}
-        summary = {k: m.get(k) for k in link.MODEL_INFO_KEYS}
+        summary = app.manifest or dict.fromkeys(link.MODEL_INFO_KEYS)
         ln.send(link.MODEL, json.dumps(summary).encode())
     elif typ == link.LOG_FETCH:
         offset = struct.unpack("<I", payload)[0]

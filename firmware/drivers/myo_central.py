@@ -17,13 +17,13 @@ from array import array
 from micropython import const
 
 from core import myo
+from core.ticks import add, diff
 from drivers.bleutil import advertises, le_bytes
 
 _IRQ_SCAN_RESULT = const(5)
 _IRQ_SCAN_DONE = const(6)
 _IRQ_PERIPHERAL_CONNECT = const(7)
 _IRQ_PERIPHERAL_DISCONNECT = const(8)
-_IRQ_GATTC_SERVICE_RESULT = const(9)
 _IRQ_GATTC_SERVICE_DONE = const(10)
 _IRQ_GATTC_CHARACTERISTIC_RESULT = const(11)
 _IRQ_GATTC_CHARACTERISTIC_DONE = const(12)
@@ -41,11 +41,8 @@ DISCOVERING = const(3)
 CONFIGURING = const(4)
 STREAMING = const(5)
 BACKOFF = const(6)
-STATE_NAMES = ("idle", "scanning", "connecting", "discovering", "configuring", "streaming",
-               "backoff")
 
 _CCCD = const(0x2902)
-_BATTERY_SERVICE = const(0x180F)
 _BATTERY_CHAR = const(0x2A19)
 _STEP_TIMEOUT_US = const(3000000)
 _BACKOFF_MIN_US = const(250000)
@@ -65,22 +62,17 @@ def _uuid16(bt, short):
 
 
 class MyoCentral:
-    def __init__(self, bt, ble, emg_mode, on_emg, ticks_us, ticks_diff, log, address=None,
+    def __init__(self, bt, ble, emg_mode, on_emg, ticks_us, log, address=None,
                  on_address=None):
-        self._bt = bt
         self._ble = ble
         self.emg_mode = emg_mode
         self._on_emg = on_emg
         self._ticks = ticks_us
-        self._diff = ticks_diff
         self._log = log
         self._on_address = on_address  # on_address(addr): a scanned armband streams
-        self._uuids = (
-            _uuid16(bt, myo.COMMAND_CHAR), _uuid16(bt, myo.FIRMWARE_CHAR),
-            _uuid16(bt, myo.FV_CHAR),
-            _uuid16(bt, 0x0105), _uuid16(bt, 0x0205), _uuid16(bt, 0x0305), _uuid16(bt, 0x0405),
-            bt.UUID(_BATTERY_CHAR),
-        )
+        self._uuids = tuple(  # in slot order: _CMD, _FW, _FV, _EMG0.._EMG0+3, _BAT
+            [_uuid16(bt, c) for c in (myo.COMMAND_CHAR, myo.FIRMWARE_CHAR, myo.FV_CHAR)]
+            + [_uuid16(bt, c) for c in myo.EMG_CHARS] + [bt.UUID(_BATTERY_CHAR)])
         self._control = le_bytes(myo.UUID_BASE % myo.CONTROL_SERVICE)
         self._cccd = bt.UUID(_CCCD)
         self._value = array("H", [0] * _NSLOTS)
@@ -175,7 +167,7 @@ class MyoCentral:
             return self.state
         st = self.state
         if st == BACKOFF:
-            if self._diff(now, self._resume_at) >= 0:
+            if diff(now, self._resume_at) >= 0:
                 self._scan_or_connect(now)
         elif st == SCANNING:
             if self._found:
@@ -204,7 +196,7 @@ class MyoCentral:
         return self.state
 
     def _late(self, now):
-        return self._diff(now, self._deadline) > _STEP_TIMEOUT_US
+        return diff(now, self._deadline) > _STEP_TIMEOUT_US
 
     def _scan_or_connect(self, now):
         if self._known:
@@ -222,7 +214,7 @@ class MyoCentral:
 
     def _retry(self, now, why):
         self.state = BACKOFF
-        self._resume_at = now + self._backoff
+        self._resume_at = add(now, self._backoff)
         self._log("MYO", "%s; retry in %d ms" % (why, self._backoff // 1000))
         self._backoff = min(self._backoff * 2, _BACKOFF_MAX_US)
 
