@@ -27,7 +27,6 @@ class EmulatedHostAdapter:
         self._seq = 0
         self.chars: dict[bytes, tuple[int, int]] = {}  # uuid (LE bytes) -> (handle, flags)
         self.advertising = False
-        self.adv_data = b""
         self.conn: int | None = None
         self._next_conn = 0x40
         self.on_notify: Callable[[int, bytes], None] | None = None
@@ -64,7 +63,6 @@ class EmulatedHostAdapter:
         elif op == OP_ADVERTISE:
             (interval,) = struct.unpack_from("<i", payload)
             self.advertising = interval >= 0
-            self.adv_data = bytes(payload[4:])
         elif op == OP_GATTS_NOTIFY:
             conn, handle = struct.unpack_from("<HH", payload)
             if conn == self.conn and self.on_notify is not None:

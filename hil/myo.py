@@ -113,7 +113,6 @@ class EmulatedMyo:
         self.last_sent_us: int | None = None
         self.dropped = 0
         self.corrupted = 0
-        self.readvertise_us = 300_000
         self._adv_resume = 0
         self._connecting: tuple[int, int, int] | None = None  # (requested, deadline, type)
 

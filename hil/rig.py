@@ -18,6 +18,8 @@ where it was): the plant time of each power-on is in `RunResult.boots`.
 
 from __future__ import annotations
 
+import bisect
+import heapq
 import os
 import re
 import select
@@ -125,8 +127,7 @@ class Rig:
 
     def at(self, t_s: float, fn: Callable[[Rig], None]) -> None:
         """Run fn(rig) when the virtual clock reaches t_s."""
-        self.events.append((round(t_s * 1e6), fn))
-        self.events.sort(key=lambda e: e[0])
+        bisect.insort(self.events, (round(t_s * 1e6), fn), key=lambda e: e[0])  # stable
 
     def power_cut(self, at_s: float, off_s: float) -> None:
         """Cut the board's power at virtual time at_s and restore it off_s later."""
@@ -182,8 +183,10 @@ class Rig:
                 self._advance(t_wake)
                 trace.append((t_wake, self.plant.x_mm, self.plant.hand_mm,
                               self.plant.tension_n, duty, led))
-                events = sorted(myo.events_until(t_wake) + self.host_radio.events_until(t_wake),
-                                key=lambda e: e[0])
+                events = myo.events_until(t_wake)
+                server_side = self.host_radio.events_until(t_wake)
+                if server_side:  # both already in time order: merge only when both speak
+                    events = list(heapq.merge(events, server_side, key=lambda e: e[0]))
                 conv = self.plant.poll_conversion()
                 if conv is not None:
                     conversions.append((self._last_conversion_us(), t_wake, conv))

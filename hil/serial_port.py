@@ -55,10 +55,6 @@ class SerialPort:
         except (BlockingIOError, OSError):
             return b""
 
-    @property
-    def backlog(self) -> int:
-        return len(self._backlog)
-
     def close(self) -> None:
         for fd in (self._master, self._slave):
             if fd is not None:

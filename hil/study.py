@@ -21,6 +21,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -87,7 +88,6 @@ class SubjectSource:
         self.t0_us: int | None = None
         self._k = 0  # samples generated
         self._chunk = chunk
-        self.cues: list[int] = []
 
     def start(self, t0_us: int, requested_mode: int) -> None:
         if requested_mode != self.emg_mode:
@@ -111,7 +111,6 @@ class SubjectSource:
             lifted = np.array([self.screen.lifted_at(t) for t in times])
             tendon = np.full(n, min(max(self.plant.x_mm / self.stroke, 0.0), 1.0))
             rows = self.stream.generate(cue, tendon, lifted).tolist()
-            self.cues.extend(cue.tolist())
             for j in range(0, n, per):
                 if per == 2:
                     payload = bytes(myo.encode_raw(rows[j], rows[j + 1]))
@@ -307,6 +306,7 @@ class Trial:
     cue_at: Callable[[int], int]
     t_from: int
 
+    @cached_property
     def arrays(self) -> dict[str, np.ndarray]:
         tel = self.res.telemetry
         keep = tel["t_us"] >= self.t_from
@@ -320,7 +320,11 @@ class Trial:
         }
 
     def score(self) -> dict:
-        a = self.arrays()
+        return dict(self._score)  # a copy: callers add and drop keys
+
+    @cached_property
+    def _score(self) -> dict:
+        a = self.arrays
         s = metrics.summary(a["cmd"], a["gt"], a["t_s"])
         return {"accuracy": 100 * s["accuracy"], "events": s["n_events"],
                 "correct": s["n_correct"], "latency_s": s["median_latency_s"],
@@ -333,10 +337,10 @@ class Trial:
                                                                a["t_s"]).results]}
 
     def figure(self, path: Path, title: str, l_open: int, l_close: int) -> Path:
-        a = self.arrays()
+        a = self.arrays
         return report.trace_figure(path, t_s=a["t_s"], labels=a["gt"], command=a["cmd"],
                                    p_open2=a["p_open2"], emg_t=a["t_s"], emg=a["emg"],
-                                   events=self.score()["event_list"], l_open=l_open,
+                                   events=self._score["event_list"], l_open=l_open,
                                    l_close=l_close, title=title)
 
 
