@@ -12,6 +12,7 @@ is; only the OS radio layer underneath is the emulator's.
 from __future__ import annotations
 
 import asyncio
+import threading
 import time
 import uuid as uuidlib
 from typing import Any
@@ -21,6 +22,7 @@ from bleak.backends.client import BaseBleakClient, NotifyCallback
 from bleak.backends.service import BleakGATTService, BleakGATTServiceCollection
 from bleak.exc import BleakError
 
+from hil import myo as emu
 from hil.ble_host import EmulatedHostAdapter
 from hil.myo import EmulatedMyo
 from host.firmware import use_firmware
@@ -32,31 +34,56 @@ _PROPS = {0x0002: "read", 0x0004: "write-without-response", 0x0008: "write", 0x0
 
 
 def _uuid_str(le: bytes) -> str:
+    """Bleak's UUID text for on-air (little-endian) 16- or 128-bit UUID bytes."""
+    if len(le) == 2:
+        return f"0000{bytes(le[::-1]).hex()}-0000-1000-8000-00805f9b34fb"
     return str(uuidlib.UUID(bytes=bytes(le[::-1])))
 
 
+class _EmulatedBackend(BaseBleakClient):
+    """What both emulated backends share: construction, MTU, no descriptors, waiting for
+    the radio, and building bleak's service collection."""
+
+    def __init__(self, address_or_ble_device: Any, **kwargs: Any) -> None:
+        super().__init__(address_or_ble_device,
+                         disconnected_callback=kwargs.get("disconnected_callback"),
+                         timeout=kwargs.get("timeout", 10.0))
+
+    @property
+    def mtu_size(self) -> int:
+        return 23
+
+    async def read_gatt_descriptor(self, descriptor: Any, **kwargs: Any) -> bytearray:
+        raise BleakError("descriptors are not emulated")
+
+    async def write_gatt_descriptor(self, descriptor: Any, data: Any) -> None:
+        raise BleakError("descriptors are not emulated")
+
+    async def _until(self, done, failure: str) -> None:  # type: ignore[no-untyped-def]
+        deadline = time.monotonic() + self._timeout
+        while not done():
+            if time.monotonic() > deadline:
+                raise BleakError(failure)
+            await asyncio.sleep(0.002)
+
+    @staticmethod
+    def _add_char(coll: BleakGATTServiceCollection, svc: BleakGATTService, handle: int,
+                  uuid_le: bytes, flags: int) -> None:
+        props = [name for bit, name in _PROPS.items() if flags & bit]
+        coll.add_characteristic(BleakGATTCharacteristic(
+            None, handle, _uuid_str(uuid_le), props, lambda: 20, svc))  # type: ignore[arg-type]
+
+
 def backend_for(adapter: EmulatedHostAdapter) -> type[BaseBleakClient]:
-    class EmulatedBleakBackend(BaseBleakClient):
-        def __init__(self, address_or_ble_device: Any, **kwargs: Any) -> None:
-            super().__init__(address_or_ble_device,
-                             disconnected_callback=kwargs.get("disconnected_callback"),
-                             timeout=kwargs.get("timeout", 10.0))
-
-        @property
-        def mtu_size(self) -> int:
-            return 23
-
+    class EmulatedBleakBackend(_EmulatedBackend):
         @property
         def is_connected(self) -> bool:
             return adapter.conn is not None
 
         async def connect(self, pair: bool, **kwargs: Any) -> None:
             adapter.connect()
-            deadline = time.monotonic() + self._timeout
-            while adapter.conn is None:
-                if time.monotonic() > deadline:
-                    raise BleakError(f"device {self.address} not found (not advertising?)")
-                await asyncio.sleep(0.002)
+            await self._until(lambda: adapter.conn is not None,
+                              f"device {self.address} not found (not advertising?)")
             self.services = self._discover()
             if pair:
                 await self.pair()
@@ -66,9 +93,7 @@ def backend_for(adapter: EmulatedHostAdapter) -> type[BaseBleakClient]:
             svc = BleakGATTService(None, 1, ble_link.SERVICE_UUID)
             coll.add_service(svc)
             for le, (handle, flags) in sorted(adapter.chars.items(), key=lambda c: c[1][0]):
-                props = [name for bit, name in _PROPS.items() if flags & bit]
-                coll.add_characteristic(BleakGATTCharacteristic(
-                    None, handle, _uuid_str(le), props, lambda: 20, svc))  # type: ignore[arg-type]
+                self._add_char(coll, svc, handle, le, flags)
             return coll
 
         async def disconnect(self) -> None:
@@ -85,16 +110,10 @@ def backend_for(adapter: EmulatedHostAdapter) -> type[BaseBleakClient]:
                                  **kwargs: Any) -> bytearray:
             raise BleakError("the link characteristics are not readable")
 
-        async def read_gatt_descriptor(self, descriptor: Any, **kwargs: Any) -> bytearray:
-            raise BleakError("descriptors are not emulated")
-
         async def write_gatt_char(self, characteristic: BleakGATTCharacteristic, data: Any,
                                   response: bool) -> None:
             le = uuidlib.UUID(characteristic.uuid).bytes[::-1]
             adapter.write(le, bytes(data))
-
-        async def write_gatt_descriptor(self, descriptor: Any, data: Any) -> None:
-            raise BleakError("descriptors are not emulated")
 
         async def start_notify(self, characteristic: BleakGATTCharacteristic,
                                callback: NotifyCallback, **kwargs: Any) -> None:
@@ -117,15 +136,10 @@ def myo_backend_for(myo: EmulatedMyo, speed: float = 1.0) -> type[BaseBleakClien
     """A bleak backend whose radio reaches an emulated Myo directly (the paper's setup
     without the orthosis: a PC and an armband). The armband's clock runs at `speed`
     times wall time in a pump thread."""
-    import threading
 
-    from hil import myo as emu
-
-    class EmulatedMyoBackend(BaseBleakClient):
+    class EmulatedMyoBackend(_EmulatedBackend):
         def __init__(self, address_or_ble_device: Any, **kwargs: Any) -> None:
-            super().__init__(address_or_ble_device,
-                             disconnected_callback=kwargs.get("disconnected_callback"),
-                             timeout=kwargs.get("timeout", 10.0))
+            super().__init__(address_or_ble_device, **kwargs)
             self._conn: int | None = None
             self._callbacks: dict[int, NotifyCallback] = {}
             self._reads: dict[int, bytes] = {}
@@ -164,10 +178,6 @@ def myo_backend_for(myo: EmulatedMyo, speed: float = 1.0) -> type[BaseBleakClien
                 myo.request(self._now(), op, payload)
 
         @property
-        def mtu_size(self) -> int:
-            return 23
-
-        @property
         def is_connected(self) -> bool:
             return self._conn is not None
 
@@ -176,22 +186,14 @@ def myo_backend_for(myo: EmulatedMyo, speed: float = 1.0) -> type[BaseBleakClien
             self._pump.start()
             self._request(emu.OP_CONNECT, bytes((0,)) + (2000).to_bytes(4, "little")
                           + emu.ADDRESS)
-            deadline = time.monotonic() + self._timeout
-            while self._conn is None:
-                if time.monotonic() > deadline:
-                    raise BleakError(f"Myo {self.address} did not answer")
-                await asyncio.sleep(0.002)
+            await self._until(lambda: self._conn is not None,
+                              f"Myo {self.address} did not answer")
             coll = BleakGATTServiceCollection()
             for s in myo.services:
-                svc = BleakGATTService(None, s.start, _uuid_str(s.uuid) if len(s.uuid) == 16
-                                       else f"0000{s.uuid[::-1].hex()}-0000-1000-8000-00805f9b34fb")
+                svc = BleakGATTService(None, s.start, _uuid_str(s.uuid))
                 coll.add_service(svc)
                 for c in s.chars:
-                    props = [name for bit, name in _PROPS.items() if c.props & bit]
-                    u = (_uuid_str(c.uuid) if len(c.uuid) == 16
-                         else f"0000{c.uuid[::-1].hex()}-0000-1000-8000-00805f9b34fb")
-                    coll.add_characteristic(BleakGATTCharacteristic(
-                        None, c.value_handle, u, props, lambda: 20, svc))  # type: ignore[arg-type]
+                    self._add_char(coll, svc, c.value_handle, c.uuid, c.props)
             self.services = coll
 
         async def disconnect(self) -> None:
@@ -219,18 +221,12 @@ def myo_backend_for(myo: EmulatedMyo, speed: float = 1.0) -> type[BaseBleakClien
                 raise BleakError("Not connected")
             return self._conn.to_bytes(2, "little")
 
-        async def read_gatt_descriptor(self, descriptor: Any, **kwargs: Any) -> bytearray:
-            raise BleakError("descriptors are not emulated")
-
         async def write_gatt_char(self, characteristic: BleakGATTCharacteristic, data: Any,
                                   response: bool) -> None:
             self._request(emu.OP_WRITE, self._conn_bytes()
                           + characteristic.handle.to_bytes(2, "little")
                           + bytes((1 if response else 0,)) + bytes(data))
             await asyncio.sleep(0.01)
-
-        async def write_gatt_descriptor(self, descriptor: Any, data: Any) -> None:
-            raise BleakError("descriptors are not emulated")
 
         async def start_notify(self, characteristic: BleakGATTCharacteristic,
                                callback: NotifyCallback, **kwargs: Any) -> None:
