@@ -22,6 +22,7 @@ from pathlib import Path
 from hil import demo
 from hil.emg_source import Replay
 from hil.rig import HEAPS, MICROPYTHON
+from host import evaluate as ev
 from host import train
 from host.firmware import use_firmware
 
@@ -102,16 +103,11 @@ def run_pipeline(image: Path, root: Path, payloads: Path, heap: str,
 
 
 def offline_opens(package: Path, split: demo.Split) -> tuple[int, int]:
-    """(OPEN decisions, frames) of the same model source and frames under CPython."""
-    ns: dict = {}
-    exec(compile((package / "model.py").read_text(), "model.py", "exec"), ns)
-    manifest = json.loads((package / "manifest.json").read_text())
-    cfg = config.DEFAULTS
+    """(OPEN decisions, frames) of the same package and frames under CPython."""
+    pkg = ev.load_package(package)
     X = train.frames(split.test).X
-    window = demo.intent.window_frames(manifest["median_window_s"], FRAME_HZ)
-    cmd = demo.offline_commands(ns["score"], manifest["open_index"], X, window,
-                                manifest.get("l_open", cfg["l_open"]),
-                                manifest.get("l_close", cfg["l_close"]))
+    cmd = ev.offline_commands(pkg.score, pkg.manifest["open_index"], X, pkg.window,
+                              pkg.l_open, pkg.l_close)
     return int(cmd.sum()), len(cmd)
 
 
