@@ -195,9 +195,7 @@ def device_spec(model: RandomForestClassifier, extra: dict[str, Any]) -> dict[st
 
 def build_manifest(model: RandomForestClassifier, model_id: str, files: dict[str, Path],
                    extra: dict[str, Any], fields: dict[str, Any]) -> dict[str, Any]:
-    clash = sorted(RESERVED & set(extra))
-    if clash:
-        raise CodegenError(f"extra_manifest may not set reserved keys {clash}")
+    """`extra` was checked against RESERVED by export_forest, before any compiling."""
     classes = [int(c) for c in model.classes_]
     manifest: dict[str, Any] = {
         "format": FORMAT,
