@@ -170,6 +170,8 @@ class Rig:
     # codegen.unixport for MICROPYTHON; another interpreter: False unless said)
     boot_fault: str = ""  # a test's: Board() raises this at every boot (ORTHO_BOOT_FAULT)
     wdt_stops_s: float | None = None  # a test's: feeds after this (s from power-on) are lost
+    flash_erase_ms: float | None = None  # a sector erase's time (None: the board's typical
+    # 45 ms; a worn NOR chip at its datasheet's maximum takes up to 400 ms)
     cost_factor: float = 0.0  # virtual us per CPU us of the interpreter (hil/cost.py)
     reset_boot_s: float = 0.5  # a watchdog reset to main.py running again
     faults: int = 0  # F_* bits in every reply from now on (Rig.inject)
@@ -439,6 +441,9 @@ class Rig:
         env.pop("MICROPYPATH", None)
         env.pop("ORTHO_BOOT_FAULT", None)
         env.pop("ORTHO_WDT_STOPS_US", None)
+        env.pop("ORTHO_FLASH_ERASE_US", None)
+        if self.flash_erase_ms is not None:
+            env["ORTHO_FLASH_ERASE_US"] = str(round(self.flash_erase_ms * 1000))
         if self.boot_fault:
             env["ORTHO_BOOT_FAULT"] = self.boot_fault
         if self.wdt_stops_s is not None:

@@ -82,10 +82,9 @@ def test_loadcell_timeout_at_the_schema_minimum_does_not_fault_in_normal_use():
               "", run_s=8.0, cfg={"loadcell_timeout_ms": 35})
     res, _ = _run(b, f, 104)
     silent = [ln for ln in res.console if "FAULT LOADCELL_SILENT" in ln]
-    # the one at boot, before the tare, and not once a second as before; one more is
-    # possible: a collection between two reads, charged by the cost model (up to ~60 ms
-    # here, the soak's worst), outlasts this least timeout now and then (issue 9, open)
-    assert len(silent) <= 2, silent
+    # the one at boot, before the tare, and not once a second as before; nor after a
+    # period the loop was late for (tests/test_late_period.py)
+    assert len(silent) == 1, silent
 
 
 def test_a_short_link_stall_is_not_also_an_emg_rate_fault(bench):

@@ -92,6 +92,8 @@ class _Sck:
             self._level = 0
 
 
+_TRACE = open(os.getenv("ORTHO_COST_TRACE"), "a") if os.getenv("ORTHO_COST_TRACE") else None
+_TRACE_US = int(os.getenv("ORTHO_COST_TRACE_US") or "300")
 _CPU_MASK = const(0x1FFFFFF)  # CPU us wrap (33 s): small ints, even times the factor
 
 
@@ -166,6 +168,8 @@ class Board:
         # us after power-on (ORTHO_WDT_STOPS_US; the flash can hold no code that runs)
         stops = os.getenv("ORTHO_WDT_STOPS_US")
         self._feed_stops = int(stops) if stops else -1
+        erase = os.getenv("ORTHO_FLASH_ERASE_US")  # a slower flash chip than the typical
+        self._erase_us = int(erase) if erase else _FLASH_ERASE_US
         self._rx = open("/dev/fd/" + rx, "rb")
         self._tx = open("/dev/fd/" + tx, "wb")
         self.DEVICE_ID = device_id()
@@ -372,7 +376,7 @@ class Board:
             size = f.seek(0, 2)
         cost = _FLASH_WRITE_US
         if size // _FLASH_SECTOR != (size - len(text)) // _FLASH_SECTOR:
-            cost += _FLASH_ERASE_US
+            cost += self._erase_us
         self._host_io(c0, cost)
         return size
 
@@ -450,6 +454,12 @@ class Board:
             self._in_sync = False
 
     def _exchange(self, t_wake, t_sent):
+        if _TRACE is not None and self._cpu is not None:
+            spent = ((self._cpu.us() - self._cpu0) & _CPU_MASK) - self._excluded
+            if spent > _TRACE_US:
+                _TRACE.write("%d cpu=%d excl=%d pins=%d ev=%d\n" % (
+                    self._base, spent, self._excluded, self.pin_calls - self._pins0,
+                    self._pend_i))
         req = self._req
         struct.pack_into(_SYNC_FMT, req, 0, _SYNC, t_wake, t_sent, self._duty, self._led,
                          self._clutch, self._fed, self._wdt_ms, self._acts, self._req_n)

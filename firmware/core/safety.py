@@ -80,6 +80,7 @@ class Safety:
         self.active = 0
         self.force = 0  # load-cell counts above the tare, from the newest usable reading
         self.cell_age = AGE_MAX  # us since the last conversion: none yet
+        self._cell_new = False  # a conversion arrived since the last check
         self._held = [0] * _N  # per fault bit: us its clearing condition has held
         self._cell_ok = False  # the last conversion was a usable reading
         self._last_raw = None
@@ -110,6 +111,7 @@ class Safety:
         """A conversion arrived (raw HX711 counts; offset: the tare). Returns True when it
         was a usable force reading."""
         self.cell_age = 0
+        self._cell_new = True
         self._cell_ok = False
         if not isinstance(raw, int) or raw >= RANGE_LIMIT or raw <= -RANGE_LIMIT:
             self._raise(faults.LOADCELL_RANGE)
@@ -145,7 +147,12 @@ class Safety:
         check; duty: the command in force over it; dx and x (counts): the encoder's motion
         over it and position; error: target - x; emg_age: us since the last EMG frame
         (None: the link is down)."""
-        self.cell_age = age(self.cell_age, dt)
+        # a conversion read this period is new now, however late the period came: a period
+        # the loop was late for (a flash erase, a collection) is the watchdog's to judge
+        if self._cell_new:
+            self._cell_new = False
+        else:
+            self.cell_age = age(self.cell_age, dt)
         if self.cell_age > self.loadcell_timeout:
             self._raise(faults.LOADCELL_SILENT)
         self._encoder(dt, duty, dx, error, x)

@@ -144,9 +144,9 @@ def test_non_numeric_and_saturated_cell_are_range_faults():
 def test_silent_cell_after_timeout():
     s, cfg = _safety()
     s.loadcell_sample(0, 0)
-    for _ in range(6):
+    for _ in range(7):  # the period that read it (age 0), then 60 ms without one: not yet
         s.check(10000, 0, 0, 0, 0, 0, False, False)
-    assert not s.active & faults.LOADCELL_SILENT  # 60 ms: not yet
+    assert not s.active & faults.LOADCELL_SILENT
     s.check(1, 0, 0, 0, 0, 0, False, False)
     assert s.active & faults.LOADCELL_SILENT
 
@@ -156,6 +156,7 @@ def test_silent_cell_stays_a_fault_past_the_tick_wrap():
     tick wraps at 17.9 min, its half at 9 min) is still silent."""
     s, cfg = _safety()
     s.loadcell_sample(0, 0)
+    s.check(100000, 0, 0, 0, 0, None, False, False)  # the period that read it
     for _ in range(36000):  # one hour, in 100 ms periods
         s.check(100000, 0, 0, 0, 0, None, False, False)
         if not s.active & faults.LOADCELL_SILENT:

@@ -172,15 +172,32 @@ def test_an_exception_holds_one_period_before_its_clear_time_starts():
     assert not _on(s, faults.EXCEPTION) and _on(s, faults.FORCE_HARD | faults.MODEL)
 
 
-def test_loadcell_silent_clears_with_conversions_exactly_at_the_timeout_age():
+def test_loadcell_silent_one_us_past_the_timeout_and_clears_exactly_after_fault_clear():
     s, c = _safety(), _Cell()
-    _chk(s, c, 1000, dt=60001)  # one us past loadcell_timeout
+    _chk(s, c, 1000)  # a conversion, read this period: its age is 0
+    _chk(s, c, None, dt=59999)
+    _chk(s, c, None, dt=1)  # 60 ms without one: at the timeout, not past it
+    assert not s.active
+    _chk(s, c, None, dt=1)
     assert _on(s, faults.LOADCELL_SILENT)
-    for _ in range(8):  # a conversion every 60 ms exactly: not silent, and it clears
+    for _ in range(8):  # a conversion every 60 ms: not silent, and it clears at 500 ms
         _chk(s, c, 1000, dt=60000)
     assert _on(s, faults.LOADCELL_SILENT)  # 480 ms
     _chk(s, c, 1000, dt=60000)
     assert not s.active
+
+
+def test_a_conversion_read_after_a_late_period_is_not_silence():
+    """The loop late by half a second (a flash erase, a collection charged by the cost
+    model): the HX711 kept converting, and the period's read is a new conversion. Before
+    the fix its age was the late period's length: LOADCELL_SILENT, the hand released."""
+    s, c = _safety(), _Cell()
+    _chk(s, c, 1000)
+    _chk(s, c, 1000, dt=459000)
+    assert not s.active
+    assert s.cell_age == 0
+    _chk(s, c, None, dt=60001)  # and silence is still silence
+    assert _on(s, faults.LOADCELL_SILENT)
 
 
 def test_emg_timeout_settles_after_exactly_emg_settle_ms_of_frames():
