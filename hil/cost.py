@@ -19,6 +19,16 @@ chaos, fannkuch, nqueens, aes, core_locals) the three routes agree on about 66x 
 time, so FACTOR_32 is 50 / 0.8 = 62. A board left at the esp32
 port's default 160 MHz would be about 1.5x slower still: the esp32s3 board sets 240 MHz.
 
+What is not charged at the factor: the emulator's own Python that stands for the
+device's C. Each emulated pin access (calibrated at boot) is charged 2 us; each other board
+call (clock, PWM, encoder, USB, watchdog) is timed as it runs (a span, its own overhead
+calibrated at boot) and charged 2 us; a GATT request through the emulated `bluetooth`
+module 30 us (NimBLE's mbufs, L2CAP, HCI) and an event's way to the Python handler 10 us;
+host file I/O (the console, flash appends) the flash's own times. Charged at the factor,
+that emulation made a control step ~1 ms longer than the device's (ticks_us alone: 150 us
+a call; tests/test_cost_model.py). The firmware's IRQ handlers run inside these spans and
+are charged: a span closes around them.
+
 What it cannot show: flash cache misses (the esp32 port runs the VM from IRAM but
 C builtins from flash, +-30 % build to build), the NimBLE and USB tasks competing for
 the CPU, and interrupt latency. Figures from it are estimates of the order of magnitude,

@@ -5,7 +5,8 @@ The ESP32-S3's flash stalls the CPU while it erases a sector: 45 ms typically, u
 declared silent after every long period: the conversion read in the period after the
 stall was aged by the stall's length, so a live HX711 looked dead and the hand was
 released in normal use. Here the event log is made to start a new sector while the hand
-is open, with the cost model on (that is what charges the erase)."""
+is open (a phone connecting over BLE writes the line), with the cost model on (that is
+what charges the erase)."""
 
 from __future__ import annotations
 
@@ -45,6 +46,7 @@ def test_a_flash_erase_at_the_datasheet_maximum_is_a_late_period_not_a_fault(ben
     rig.flash_erase_ms = ERASE_MS
     at = matrix.at_open(bench)
     rig.at(at, _next_append_erases)
+    rig.at(at + 0.2, lambda r: r.host_radio.connect())  # the app logs it: that line erases
     res = rig.run(at + 4.0)
     records = eventlog.records(res.console)
     stop = [r.text for r in records if r.code == "STOP"]

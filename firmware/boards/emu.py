@@ -41,6 +41,7 @@ _TX_MAX = const(2048)
 _RX_MAX = const(512)
 _PENDING_MAX = const(24)
 _PIN_DEVICE_US = const(2)  # one machine.Pin access on the ESP32-S3 (an estimate)
+_CALL_DEVICE_US = const(2)  # a board call's C side there: ticks, PWM, PCNT (an estimate)
 _FLASH_WRITE_US = const(1500)  # a small LittleFS append on the ESP32-S3's flash ...
 _FLASH_SECTOR = const(4096)  # ... and when it starts a new sector, its erase
 _FLASH_ERASE_US = const(45000)  # (45 ms typical for a 4 KB sector, GD25Q/W25Q datasheets)
@@ -92,7 +93,10 @@ class _Sck:
             self._level = 0
 
 
-_TRACE = open(os.getenv("ORTHO_COST_TRACE"), "a") if os.getenv("ORTHO_COST_TRACE") else None
+# the cost model's diagnosis: each step's CPU us (pins included, host I/O and spans not)
+# above ORTHO_COST_TRACE_US, appended to the file ORTHO_COST_TRACE names
+_TRACE_PATH = os.getenv("ORTHO_COST_TRACE") or ""
+_TRACE = open(_TRACE_PATH, "a") if _TRACE_PATH else None
 _TRACE_US = int(os.getenv("ORTHO_COST_TRACE_US") or "300")
 _CPU_MASK = const(0x1FFFFFF)  # CPU us wrap (33 s): small ints, even times the factor
 
@@ -219,6 +223,13 @@ class Board:
         self.loadcell = HX711(self._dout, _Sck(self._dout, self))
         self._pin_emu_x16 = self._calibrate_pins() if self._cpu is not None else 0
         self._wall_due = 0  # host clock (time.ticks_us) when the next pending event can be due
+        # what stands for the device's C (this board's bookkeeping, the emulated bluetooth
+        # module) is timed and left out, each span charged the device's estimate instead
+        self._depth = 0
+        self._span_c = 0
+        self.spans = 0
+        self._spans0 = 0
+        self._span_leak_x16 = self._calibrate_spans() if self._cpu is not None else 0
 
     # clock -------------------------------------------------------------------------
 
@@ -229,7 +240,7 @@ class Board:
             return self._base
         spent16 = (((self._cpu.us() - self._cpu0) & _CPU_MASK) - self._excluded) << 4
         pins = self.pin_calls - self._pins0
-        spent16 -= pins * self._pin_emu_x16
+        spent16 -= pins * self._pin_emu_x16 + (self.spans - self._spans0) * self._span_leak_x16
         if spent16 < 0:
             spent16 = 0
         t = (self._base + (spent16 * self._factor16 >> 8) + pins * _PIN_DEVICE_US
@@ -255,11 +266,30 @@ class Board:
         self.pin_calls = 0
         return runs[2] // 200
 
+    def _calibrate_spans(self):
+        """CPU us x16 an empty span costs here beyond what it times (its own calls)."""
+        cpu = self._cpu
+        assert cpu is not None
+        runs = []
+        for _ in range(5):
+            ex = self._excluded
+            t = cpu.us()
+            for _ in range(200):
+                self.span_in()
+                self.span_out(0)
+            runs.append((((cpu.us() - t) & _CPU_MASK) - (self._excluded - ex)) << 4)
+        runs.sort()
+        self._excluded = self._charged = self.spans = 0
+        return runs[2] // 200
+
     def ticks_us(self):
         if self._dispatching:
             return self._irq_t
+        self.span_in()
         self._poll_pending()
-        return self._now()
+        t = self._now()
+        self.span_out(_CALL_DEVICE_US)
+        return t
 
     def sleep_until(self, t):
         now = self._now()
@@ -272,14 +302,18 @@ class Board:
 
     def motor(self, duty):
         if duty != self._duty:
+            self.span_in()
             self._duty = duty
             self._act()
+            self.span_out(_CALL_DEVICE_US)
 
     def clutch(self, engaged):
         c = 1 if engaged else 0
         if c != self._clutch:
+            self.span_in()
             self._clutch = c
             self._act()
+            self.span_out(_CALL_DEVICE_US)
 
     def _act(self):
         """Record when an actuator changed, so the plant applies it at that instant."""
@@ -296,15 +330,21 @@ class Board:
     def encoder(self):
         if self._faults & _F_ENCODER_IO:
             raise OSError(5)
+        self.span_in()
         self._poll_pending()
+        self.span_out(_CALL_DEVICE_US)
         return self._enc
 
     def button(self):
+        self.span_in()
         self._poll_pending()
+        self.span_out(_CALL_DEVICE_US)
         return bool(self._button)
 
     def led(self, state):
+        self.span_in()
         self._poll_pending()
+        self.span_out(_CALL_DEVICE_US)
         self._led = state
 
     def repl(self):
@@ -321,9 +361,11 @@ class Board:
         self._fed = self._now()
 
     def wdt_feed(self):
+        self.span_in()
         now = self._now()
         if self._feed_stops < 0 or ticks.diff(now, self._feed_stops) < 0:
             self._fed = now
+        self.span_out(_CALL_DEVICE_US)
 
     def reset_cause(self):
         return self._reset_cause
@@ -345,12 +387,17 @@ class Board:
         self._req_n += 1
 
     def serial_write(self, data):
-        """Never blocks (drivers.usbtx): the sync drains what the host's FIFO takes."""
+        """Never blocks (drivers.usbtx): the sync drains what the host's FIFO takes. The
+        ring's put is the device's own code (boards/esp32s3.py), charged as it runs."""
+        self.span_in()
         self._poll_pending()
+        self.span_out(0)
         return self.tx.put(data)
 
     def serial_read(self, buf):
+        self.span_in()
         self._poll_pending()
+        self.span_out(_CALL_DEVICE_US)
         n = self._in_len - self._in_pos
         if n <= 0:
             return 0
@@ -379,6 +426,20 @@ class Board:
             cost += self._erase_us
         self._host_io(c0, cost)
         return size
+
+    def span_in(self):
+        """Entering code that stands for the device's C: not charged at the bytecode
+        factor. Spans nest; the outermost one is timed."""
+        if self._depth == 0 and self._cpu is not None:
+            self._span_c = self._cpu.us()
+        self._depth += 1
+
+    def span_out(self, device_us):
+        self._depth -= 1
+        if self._depth == 0 and self._cpu is not None:
+            self._excluded += (self._cpu.us() - self._span_c) & _CPU_MASK
+            self._charged += device_us
+            self.spans += 1
 
     def _host_io(self, c0, device_us):
         if self._cpu is not None:
@@ -425,9 +486,27 @@ class Board:
                 ev = self._pend[i]
                 self._pend[i] = None
                 self._irq_t = t_ev if ticks.diff(t_ev, now) > 0 else now
-                bluetooth._dispatch(ev[0], ev[1], len(ev[1]))  # type: ignore[attr-defined]
+                depth = self._suspend()
+                try:
+                    bluetooth._dispatch(ev[0], ev[1], len(ev[1]))  # type: ignore[attr-defined]
+                finally:
+                    self._resume(depth)
         finally:
             self._dispatching = False
+
+    def _suspend(self):
+        """Close the open span (an IRQ handler is the firmware's code, charged)."""
+        depth = self._depth
+        if depth:
+            self._depth = 1
+            self.span_out(0)
+        return depth
+
+    def _resume(self, depth):
+        if depth:
+            self._depth = 0
+            self.span_in()
+            self._depth = depth
 
     def _compact(self):
         """Keep the pending events not delivered yet, at the front."""
@@ -535,9 +614,11 @@ class Board:
                 self._dispatching = False
         self._base = self._mono = t_now
         self._excluded = self._charged = 0
+        self._depth = 0  # a span an exception left open ends here
         if self._cpu is not None:
             self._cpu0 = self._cpu.us()
             self._pins0 = self.pin_calls
+            self._spans0 = self.spans
             self._plan()
 
     def _read_into(self, buf, n):

@@ -70,8 +70,21 @@ _ble = None
 
 
 def _attach(link):
-    global _link
+    global _link, _span_in, _span_out
     _link = link
+    # the emulated board times this module's Python as what it stands for: NimBLE and
+    # modbluetooth's C, charged as the device's estimate (hil/cost.py)
+    _span_in = getattr(link, "span_in", _no_span)
+    _span_out = getattr(link, "span_out", _no_span)
+
+
+def _no_span(*_):
+    pass
+
+
+_span_in = _span_out = _no_span
+_REQ_DEVICE_US = const(30)  # a GATT request's C on the ESP32-S3: NimBLE's mbufs, L2CAP, HCI
+_IRQ_DEVICE_US = const(10)  # an event's way from NimBLE's task to the Python handler
 
 
 def _need_active():
@@ -82,7 +95,11 @@ def _need_active():
 def _req(op, fmt, *args, tail=b""):
     """One radio request: a packed head and the `tail` bytes."""
     _need_active()
-    _link.radio(op, struct.pack(fmt, *args) + _bytes(tail))
+    _span_in()
+    try:
+        _link.radio(op, struct.pack(fmt, *args) + _bytes(tail))
+    finally:
+        _span_out(_REQ_DEVICE_US)
 
 
 def _take_buffer():
@@ -350,10 +367,22 @@ def _dispatch(event, buf, n):
     ble = _ble
     if ble is None:
         return
-    mv = memoryview(buf)[:n]
     if event == 4:  # GATTS_READ_REQUEST: the stack answers, asking the handler first
         ble._remote_read(*struct.unpack_from("<HH", buf))
         return
+    _span_in()
+    try:
+        handler, data = _decode(ble, event, buf, n)
+    finally:
+        _span_out(_IRQ_DEVICE_US)
+    if handler is not None:
+        handler(event, data)
+
+
+def _decode(ble, event, buf, n):
+    """The stack's part of one event: its tables updated, and the handler's arguments
+    (None: nothing for the handler)."""
+    mv = memoryview(buf)[:n]
     if event in (1, 7):
         ble._conns.add(struct.unpack_from("<H", buf)[0])
     elif event in (2, 8):
@@ -361,7 +390,7 @@ def _dispatch(event, buf, n):
     elif event == 3:  # GATTS_WRITE: conn, handle; the value lands in the local table first
         ble._remote_write(struct.unpack_from("<HH", buf)[1], mv[4:])
     if ble._handler is None:
-        return
+        return None, None
     if event == 5:  # SCAN_RESULT: addr_type, addr, adv_type, rssi, adv_data
         addr_type, adv_type, rssi = struct.unpack_from("<BBb", buf, 6)
         data = (addr_type, mv[:6], adv_type, rssi, mv[9:])
@@ -379,4 +408,4 @@ def _dispatch(event, buf, n):
             data += (mv[k:k + 6],)
     else:
         data = (bytes(mv),)
-    ble._handler(event, data)
+    return ble._handler, data
