@@ -21,7 +21,6 @@ CALLS = 20000
 # charged). The median of five runs each, against the host's noise.
 SCRIPT = """
 import emutime
-from micropython import const
 from boards import emu
 b = emu.Board()
 class R:
@@ -31,23 +30,24 @@ r = R()
 per, ref = [], []
 for _ in range(5):
     t0 = b.ticks_us()
-    for _ in range(%(n)d):
+    for _ in range(N):
         b.ticks_us()
-    per.append((b.ticks_us() - t0) / %(n)d)
+    per.append((b.ticks_us() - t0) / N)
     c0 = emutime.thread_cpu_us()
-    for _ in range(%(n)d):
+    for _ in range(N):
         r.nop()
-    ref.append((emutime.thread_cpu_us() - c0) * %(f)r / %(n)d)
+    ref.append((emutime.thread_cpu_us() - c0) * F / N)
 per.sort()
 ref.sort()
-print("per=%%.2f ref=%%.2f" %% (per[2], ref[2]))
-""" % {"n": CALLS, "f": FACTOR}
+print("per=" + str(per[2]) + " ref=" + str(ref[2]))
+"""
 
 
 def _measure(**env: str) -> tuple[float, float]:
     full = dict(os.environ, MICROPYPATH=str(ROOT / "firmware"), ORTHO_EMU_RX="0",
                 ORTHO_EMU_TX="1", ORTHO_COST_FACTOR=repr(FACTOR), **env)
-    proc = subprocess.run([str(MICROPYTHON), "-c", SCRIPT], env=full, capture_output=True,
+    code = f"N = {CALLS}\nF = {FACTOR!r}\n" + SCRIPT
+    proc = subprocess.run([str(MICROPYTHON), "-c", code], env=full, capture_output=True,
                           text=True, timeout=120, stdin=subprocess.DEVNULL)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     fields = dict(w.split("=") for w in proc.stdout.split())
