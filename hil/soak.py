@@ -15,8 +15,10 @@ three periods, or a watchdog reset.
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -32,6 +34,7 @@ from host.flash import build_image, install_emulated
 HEAP_GROWTH_MAX = 1024  # bytes of live heap the last HEALTH may hold over the first
 GC_PERIODS_MAX = 3  # a collection may delay the next step by this many control periods
 SLOW_SHARE_MAX = 0.001  # periods (collections aside) whose work may outlast the period
+BUSY_LOAD = 1.6  # a 1-minute load average above this: other work shared the machine
 
 
 def run(hours: float, cost_factor: float, out: Path, seed: int = 0) -> RunResult:
@@ -104,6 +107,33 @@ def judge(res: RunResult) -> tuple[list[str], dict]:
     return fails, figures
 
 
+class _LoadWatch:
+    """The host's 1-minute load average every few seconds, beside the run."""
+
+    def __init__(self, every_s: float = 5.0):
+        self.samples: list[float] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, args=(every_s,), daemon=True)
+        self._thread.start()
+
+    def _watch(self, every_s: float) -> None:
+        while not self._stop.wait(every_s):
+            self.samples.append(os.getloadavg()[0])
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.samples.append(os.getloadavg()[0])
+
+    @property
+    def mean(self) -> float:
+        return sum(self.samples) / len(self.samples)
+
+    @property
+    def max(self) -> float:
+        return max(self.samples)
+
+
 def _fields(text: str) -> dict:
     return {k: int(v) for k, v in re.findall(r"(\w+)=(\d+)", text)}
 
@@ -125,7 +155,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("build/soak"))
     args = ap.parse_args(argv)
     t0 = time.monotonic()
-    res = run(args.hours, args.cost, args.out)
+    load = _LoadWatch()
+    try:
+        res = run(args.hours, args.cost, args.out)
+    finally:
+        load.stop()
     fails, fig = judge(res)
     h = fig["health"]
     print(f"soak: {fig['device_h']} h of device time in {fig['wall_s']} s "
@@ -146,6 +180,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {x['t_s'] / 3600:5.2f} h  heap_live {x['heap_live']:6d} B  worst "
               f"{x['worst_us']:6d} us  gc {x['worst_gc_us']:6d} us  slow {x['slow']}  "
               f"missed {x['overruns']}")
+    print(f"host load average during the soak (the soak itself ~1): mean {load.mean:.2f}, "
+          f"max {load.max:.2f}")
+    if load.max > BUSY_LOAD:
+        print("  the machine was busy: the cost model charges what the host's interrupts and "
+              "contention add to the interpreter's CPU time, so the timing figures above "
+              "overstate the device's; run make soak on an idle machine")
     print(f"({time.monotonic() - t0:.0f} s in all)")
     if fails:
         print("SOAK FAILED: " + "; ".join(fails))
