@@ -48,7 +48,7 @@ from codegen.mpy import compile_mpy, mpy_cross_version
 from host.firmware import use_firmware
 
 use_firmware()
-from core import config  # noqa: E402
+from core import config, features  # noqa: E402
 
 FORMAT = 2
 OPEN_LABEL, CLOSE_LABEL = 1, 0
@@ -177,12 +177,19 @@ def device_spec(model: RandomForestClassifier, extra: dict[str, Any]) -> dict[st
                            f"(the device refuses a package without them), got {spec!r}")
     if spec["emg_mode"] not in (0x01, 0x03):
         raise CodegenError(f"features.emg_mode must be 0x01 or 0x03, got {spec['emg_mode']!r}")
-    if list(spec["channels"]) != list(range(len(spec["channels"]))) or len(spec["channels"]) != n:
-        raise CodegenError(f"features.channels {spec['channels']!r} must be 0..{n - 1} in order, "
-                           f"one per model feature")
-    if spec["emg_mode"] == 0x03 and not isinstance(spec.get("envelope_window"), int):
+    if list(spec["channels"]) != list(range(features.CHANNELS)):
+        raise CodegenError(f"features.channels {spec['channels']!r} must be 0..7 in order")
+    if spec["emg_mode"] == 0x03 and "kind" not in spec \
+            and not isinstance(spec.get("envelope_window"), int):
         raise CodegenError("features.envelope_window (raw samples per envelope) is required "
                            "for EMG mode 0x03")
+    try:  # what the device will build from it (core.modelpkg.check_spec)
+        ex = features.from_spec(spec, spec["emg_mode"])
+    except ValueError as e:
+        raise CodegenError(f"features: the device would refuse this spec: {e}") from None
+    if ex.n_features != n:
+        raise CodegenError(f"features: the spec makes {ex.n_features} features, the model "
+                           f"takes {n}")
     cfg = config.DEFAULTS
     out = {k: extra.get(k, cfg[k]) for k in ("l_open", "l_close", "median_window_s")}
     for k in ("l_open", "l_close"):

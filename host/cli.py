@@ -172,10 +172,19 @@ def _disable(progress: bool | None, items: Sequence[Any]) -> bool | None:
 
 
 def _describe(s: se.Session) -> str:
+    """What import detected: rows (and rows folded into repeated frames), the time the
+    rows span, the EMG mode (0x01 envelope / 0x03 raw) and the rate: the typical step's
+    and, where they differ (dropped frames), the mean over the span."""
+    r = s.rec
     n_open = int(np.sum(s.instruction == lb.INSTRUCTION_CODES["open"]))
     dev = "with device" if s.has_device else "no device"
-    return (f"{s.name}: subject {s.subject}, {len(s)} rows, {s.rec.duration_s:.1f} s, "
-            f"EMG mode {s.rec.emg_mode:#04x} at {s.rec.rate_hz:g} Hz, {dev}, "
+    mode = {0x01: "envelope", 0x03: "raw"}.get(r.emg_mode, "?")
+    folded = f" ({r.folded_rows} repeated rows folded)" if r.folded_rows else ""
+    rate = f"{r.rate_hz:.1f} Hz"
+    if abs(r.mean_rate_hz - r.rate_hz) > 0.005 * r.rate_hz:
+        rate += f" typical step, {r.mean_rate_hz:.1f} Hz mean"
+    return (f"{s.name}: subject {s.subject}, {len(s)} rows{folded}, {r.span_s:.1f} s, "
+            f"EMG mode {r.emg_mode:#04x} ({mode}) at {rate}, {dev}, "
             f"{100 * n_open / max(1, len(s)):.0f} % open instruction")
 
 
@@ -235,17 +244,37 @@ def _frames(sessions: Sequence[se.Session], scheme: str) -> list[ev.SessionFrame
 
 
 def manifest_extra(emg_mode: int, l_open: int, l_close: int,
-                   training: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Feature spec, control parameters and provenance the package carries to the device."""
+                   training: dict[str, Any] | None = None, *,
+                   spec: dict[str, Any] | None = None, reference: list | None = None,
+                   donning: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Feature spec, control parameters and provenance the package carries to the device:
+    the features the model was trained on (``spec``; default the paper's for the mode),
+    the training donning's calibration figures and how the device calibrates against
+    them (``core.donning``)."""
+    sp = dict(spec) if spec is not None else ev.default_spec(emg_mode)
+    if sp.get("emg_mode") != emg_mode:
+        raise Refused(f"feature spec for EMG mode {sp.get('emg_mode')}, training data is "
+                      f"mode {emg_mode:#04x}")
     extra: dict[str, Any] = {
-        "features": {"emg_mode": emg_mode, "rate_hz": ev.FRAME_HZ,
-                     "channels": list(range(features.CHANNELS)),
-                     "envelope_window": features.DEFAULT_WINDOW},
+        "features": sp,
         "l_open": int(l_open), "l_close": int(l_close),
         "median_window_s": config.DEFAULTS["median_window_s"],
     }
+    if reference is not None:
+        extra["donning_reference"] = [None if r is None else [int(v) for v in r]
+                                      for r in reference]
+        extra["donning"] = dict(donning or {"gains": "channel", "rotate": True})
     if training is not None:
         extra["training"] = training
+    return extra
+
+
+def _trained_extra(emg_mode: int, tr: Any, training: dict[str, Any] | None = None
+                   ) -> dict[str, Any]:
+    """manifest_extra for a host.training result."""
+    extra = manifest_extra(emg_mode, tr.l_open, tr.l_close, training, spec=tr.spec,
+                           reference=tr.reference, donning=tr.donning or None)
+    extra["median_window_s"] = float(tr.median_window_s)
     return extra
 
 
@@ -254,7 +283,7 @@ def _model_id(sessions: Sequence[se.Session], tr: Any) -> str:
     for s in tr.streams:
         h.update(s.X.tobytes())
         h.update(s.labels.tobytes())
-    h.update(f"{tr.limits}{tr.seed}{tr.l_open}{tr.l_close}".encode())
+    h.update(f"{tr.limits}{tr.seed}{tr.l_open}{tr.l_close}{sorted(tr.spec.items())}".encode())
     subjects = "+".join(sorted({s.subject for s in sessions}))
     return (f"{subjects}-rf{tr.limits.trees}d{tr.limits.depth}n{tr.limits.nodes}"
             f"s{tr.seed}-{h.hexdigest()[:8]}")
@@ -278,29 +307,73 @@ def training_report(sessions: Sequence[se.Session], tr: Any, profile: str,
         "frames": {"labelled": int(np.sum(labs != lb.UNLABELLED)),
                    "open": int(np.sum(labs == 1)), "close": int(np.sum(labs == 0)),
                    "unlabelled": int(np.sum(labs == lb.UNLABELLED))},
-        "cv": {"cycles": len(tr.cv.cycles), "folds": tr.cv.folds,
-               "training_frames_per_fold": tr.cv.fold_sizes},
+        "cv": {"cycles": sum(1 for h in tr.cv.cycles if h.variant == 0),
+               "folds": tr.cv.folds, "training_frames_per_fold": tr.cv.fold_sizes},
+        "features": tr.spec,
+        "search": tr.search,
+        "donning_reference": tr.reference,
         "thresholds": {
             "l_open": tr.l_open / intent.Q, "l_close": tr.l_close / intent.Q,
             "l_open_permille": tr.l_open, "l_close_permille": tr.l_close,
             "l_open_source": tr.l_open_source, "l_close_source": tr.l_close_source,
             "reason": tr.choice.reason, "feasible_pairs": tr.choice.feasible,
+            "warning": tr.choice.warning,
             "chosen": point.as_dict(), "grid": [p.as_dict() for p in tr.points],
         },
         "seconds": round(seconds, 3),
     }
 
 
+def _options(args: argparse.Namespace, emg_mode: int) -> Any:
+    """What cross-validation may choose from, narrowed by the command line."""
+    from host import training
+    o = training.Options()
+    kw: dict[str, Any] = {"seed": args.seed, "folds": args.folds}
+    if args.features == "paper":
+        kw.update(raw_kinds=(features.ENVELOPE,), frame_kinds=(features.FRAME,))
+    if args.window is not None:
+        kw["raw_windows" if emg_mode == features.EMG_RAW else "frame_windows"] = (args.window,)
+    if args.step is not None:
+        kw["raw_steps"] = (args.step,)
+    if args.trees is not None:
+        kw["trees"] = tuple(t for t in o.trees if t <= args.trees) or (args.trees,)
+        kw["base_trees"] = min(o.base_trees, args.trees)
+    if args.gains is not None:
+        kw["gains"] = args.gains
+    return training.Options(**{**o.__dict__, **kw}).validate()
+
+
+def _cut_all(sessions: Sequence[se.Session], args: argparse.Namespace) -> list[se.Session]:
+    from host import cuts
+    out = list(sessions)
+    for text in args.cut or []:
+        c = _parse_cut(cuts, text)
+        out = [cuts.keep(s, c) for s in out]
+    for text in args.drop or []:
+        c = _parse_cut(cuts, text)
+        out = [cuts.drop(s, c) for s in out]
+    return out
+
+
+def _parse_cut(cuts: Any, text: str) -> Any:
+    try:
+        return cuts.parse(text)
+    except ValueError as e:
+        raise Refused(str(e)) from None
+
+
 def run_train(sessions: Sequence[se.Session], args: argparse.Namespace
               ) -> tuple[Any, dict[str, Any]]:
     """Everything `train` computes, nothing written (the benchmark times this)."""
-    th = _th()
+    from host import training
     t0 = time.perf_counter()
     limits = _limits(args)
-    streams = _frames(sessions, args.labelling)
-    tr = th.train(streams, limits, seed=args.seed, folds=args.folds,
-                  l_open=_permille(args.l_open, "--l-open"),
-                  l_close=_permille(args.l_close, "--l-close"), progress=_progress(args))
+    modes = {s.rec.emg_mode for s in sessions}
+    if len(modes) != 1:
+        raise Refused(f"cannot train on a mix of EMG modes {sorted(modes)}")
+    tr = training.train(sessions, limits, _options(args, modes.pop()), scheme=args.labelling,
+                        l_open=_permille(args.l_open, "--l-open"),
+                        l_close=_permille(args.l_close, "--l-close"), progress=_progress(args))
     from codegen.export import forest_stats
     forest = forest_stats(tr.model)
     model_id = _model_id(sessions, tr)
@@ -310,17 +383,22 @@ def run_train(sessions: Sequence[se.Session], args: argparse.Namespace
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    sessions = _load_all(args.sessions, None, _progress(args))
+    sessions = _cut_all(_load_all(args.sessions, None, _progress(args)), args)
     tr, rep = run_train(sessions, args)
     rp = _rp()
     th_ = rep["thresholds"]
+    sp = rep["features"]
     _say(f"trained {rep['model_id']}: {rep['forest']['n_estimators']} trees, depth "
          f"{rep['forest']['max_depth']}, {rep['forest']['n_nodes']} nodes on "
-         f"{rep['frames']['labelled']} frames")
+         f"{rep['frames']['labelled']} frames; features {sp['kind']} window "
+         f"{sp.get('window')} step {sp.get('step')} ({len(rep['search'])} settings "
+         "cross-validated)")
     _say(f"L_O = {th_['l_open']:.3f} ({th_['l_open_source']}), L_C = {th_['l_close']:.3f} "
          f"({th_['l_close_source']}): cross-validated {th_['chosen']['correct']}/"
          f"{th_['chosen']['events']} correct events, {th_['chosen']['sustained_spurious']} "
          "spurious during sustained intent")
+    if th_["warning"]:
+        _err_plain(f"orthosis: warning: {th_['warning']}")
     from codegen.errors import CodegenError
     from codegen.export import export_forest
     X = np.concatenate([s.X[s.labelled] for s in tr.streams])
@@ -329,8 +407,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         try:
             pkg = export_forest(tr.model, tmp / "package", model_id=rep["model_id"],
                                 profile=args.profile, train_data=(X, y),
-                                extra_manifest=manifest_extra(
-                                sessions[0].rec.emg_mode, tr.l_open, tr.l_close, {
+                                extra_manifest=_trained_extra(
+                                sessions[0].rec.emg_mode, tr, {
                                     "sessions": [s["name"] for s in rep["sessions"]],
                                     "profile": rep["profile"], "seed": rep["seed"],
                                     "labelling": sorted({s["labelling"]
@@ -370,27 +448,46 @@ def _save_trace(path: Path, e: ev.Evaluation) -> None:
         emg=e.session.rec.emg.astype(np.int32), l_open=e.l_open, l_close=e.l_close)
 
 
+def _line(m: dict[str, Any]) -> str:
+    lat = m["median_latency_s"]
+    return (f"accuracy {100 * m['accuracy']:.1f} %, correct events "
+            f"{m['n_correct']}/{m['n_events']}, median latency "
+            f"{'n/a' if lat is None else f'{1000 * lat:.0f} ms'}, spurious "
+            f"{m['spurious_changes_per_min']:.2f}/min")
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    from host import donning as dn
+    from host import metrics
     pkg = ev.load_package(args.model)
-    sessions = _load_all(args.sessions, None, _progress(args))
+    sessions = _cut_all(_load_all(args.sessions, None, _progress(args)), args)
     lo = _permille(args.l_open, "--l-open")
     lc = _permille(args.l_close, "--l-close")
-    results = [ev.evaluate(pkg, s, l_open=lo, l_close=lc, scheme=args.labelling,
+    cmap = None
+    if args.calibration is not None:
+        if pkg.reference is None:
+            raise Refused(f"{args.model}: the package has no donning reference to calibrate "
+                          "against (trained before issue 10, or with the paper's features)")
+        cal = se.load_any(args.calibration)
+        opts = pkg.manifest.get("donning") or {}
+        cmap = dn.calibrate(pkg.reference, cal, opts.get("gains", "channel"),
+                            opts.get("rotate", True))
+    results = [ev.evaluate(pkg, s, l_open=lo, l_close=lc, scheme=args.labelling, cmap=cmap,
                            progress=_progress(args)) for s in sessions]
     names = _unique([r.session.name for r in results])
     out_json = []
     say = _err_plain if args.json else _say  # --json: stdout carries only the JSON
+    if cmap is not None:
+        say(f"donning calibration from {args.calibration}: shift {cmap.shift}, gains "
+            f"{list(cmap.gains)} (1/256)")
     for name, r in zip(names, results, strict=True):
-        m = r.metrics
-        lat = m["median_latency_s"]
-        say(f"{name}: accuracy {100 * m['accuracy']:.1f} %, correct events "
-             f"{m['n_correct']}/{m['n_events']}, median latency "
-             f"{'n/a' if lat is None else f'{1000 * lat:.0f} ms'}, spurious "
-             f"{m['spurious_changes_per_min']:.2f}/min "
-             f"(L_O={r.l_open / 1000:.2f} L_C={r.l_close / 1000:.2f}, {r.frames.scheme})")
+        say(f"{name}: {_line(r.metrics)} "
+            f"(L_O={r.l_open / 1000:.2f} L_C={r.l_close / 1000:.2f}, {r.frames.scheme})")
         j = r.to_json()
         j["name"] = name
         out_json.append(j)
+    pooled = metrics.pooled([r.metrics for r in results])
+    say(f"pooled over {len(results)} file(s): {_line(pooled)}")
     if args.out is not None:
         with staged_dir(Path(args.out), args.force) as tmp:
             for name, r, j in zip(names, results, out_json, strict=True):
@@ -398,9 +495,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 d.mkdir()
                 (d / "evaluation.json").write_text(json.dumps(j, indent=1) + "\n")
                 _save_trace(d / "trace.npz", r)
-        say(f"wrote {args.out}/ ({len(results)} evaluation(s))")
+            (tmp / "pooled.json").write_text(json.dumps(pooled, indent=1) + "\n")
+        say(f"wrote {args.out}/ ({len(results)} evaluation(s), pooled.json)")
     if args.json:
-        print(json.dumps(out_json, indent=1))
+        print(json.dumps({"evaluations": out_json, "pooled": pooled}, indent=1))
     return EXIT_OK
 
 
@@ -500,6 +598,15 @@ def _labelling_arg(p: argparse.ArgumentParser) -> None:
                         "(open -> O, relax/close -> C) otherwise (default auto)")
 
 
+def _cut_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--cut", action="append", metavar="SPEC",
+                   help="keep only this part of every session: A:B seconds, A%%:B%% of its "
+                        "duration, or cycles:I-J (1-based); repeatable")
+    p.add_argument("--drop", action="append", metavar="SPEC",
+                   help="remove this part of every session (same forms; e.g. train with "
+                        "--drop cycles:2, evaluate with --cut cycles:2)")
+
+
 def parser() -> argparse.ArgumentParser:
     fmt = argparse.RawDescriptionHelpFormatter
     ap = argparse.ArgumentParser(
@@ -550,8 +657,19 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--folds", type=int, default=DEFAULT_FOLDS,
                    help=f"cross-validation folds over cycles (default {DEFAULT_FOLDS}; "
                         "capped at the number of cycles = leave-one-cycle-out)")
+    p.add_argument("--features", choices=["td", "paper"], default="td",
+                   help="td: time-domain features (MAV, WL, ZC, SSC; mode 0x01: values, sum, "
+                        "WL), window and step cross-validated (default); paper: the paper's "
+                        "envelope / values")
+    p.add_argument("--window", type=int, help="pin the feature window (raw samples; mode "
+                                              "0x01: frames) instead of cross-validating it")
+    p.add_argument("--step", type=int, help="pin the feature step (raw samples, multiple "
+                                            "of 4)")
+    p.add_argument("--gains", choices=["channel", "global", "none"],
+                   help="what the device's donning calibration normalises (default channel)")
     _threshold_args(p, "overrides the cross-validated choice")
     _labelling_arg(p)
+    _cut_args(p)
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser(
@@ -568,8 +686,13 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="output folder")
     p.add_argument("--force", action="store_true", help="replace an existing output folder")
     p.add_argument("--json", action="store_true", help="also print the results as JSON")
+    p.add_argument("--calibration", type=Path, metavar="SESSION",
+                   help="a donning calibration recording (rest, open, close) of the sessions' "
+                        "donning: the device's channel map is computed from it against the "
+                        "package's reference and applied before the features")
     _threshold_args(p, "overrides the package's value")
     _labelling_arg(p)
+    _cut_args(p)
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser(

@@ -92,6 +92,8 @@ class Recording:
         emg_mode: :data:`EMG_MODE_ENVELOPE` (0x01) or :data:`EMG_MODE_RAW` (0x03).
         source: where the samples came from (file path, or several joined by ``" + "``).
         note: free-text caveats (assumed rate, rebased times, de-duplication, ...).
+        folded_rows: logged rows folded into the frame before them (ChatEMG's 100 Hz rows
+            repeating 50 Hz frames, :func:`dedupe_repeated_frames`).
     """
 
     emg: np.ndarray
@@ -102,6 +104,7 @@ class Recording:
     emg_mode: int
     source: str
     note: str = ""
+    folded_rows: int = 0
 
     def __post_init__(self) -> None:
         n = self.emg.shape[0]
@@ -125,6 +128,20 @@ class Recording:
     def duration_s(self) -> float:
         """Covered time: ``n`` samples of ``1 / rate_hz`` each."""
         return len(self) / self.rate_hz
+
+    @property
+    def span_s(self) -> float:
+        """Time the samples actually span: first to last, plus one median step (the last
+        sample's own period); a recording with gaps spans more than ``duration_s``."""
+        n = len(self)
+        if n < 2:
+            return n / self.rate_hz
+        return float(self.t_s[-1] - self.t_s[0] + np.median(np.diff(self.t_s)))
+
+    @property
+    def mean_rate_hz(self) -> float:
+        """Samples per second over :attr:`span_s` (``rate_hz`` is the typical step's)."""
+        return len(self) / self.span_s if len(self) else self.rate_hz
 
 
 # --------------------------------------------------------------------------- helpers
@@ -380,6 +397,7 @@ def dedupe_repeated_frames(rec: Recording) -> Recording:
         t_s=t,
         rate_hz=rate,
         note=f"{note}deduped {removed} repeated rows of {n}; rate re-inferred {rate:.3f} Hz",
+        folded_rows=rec.folded_rows + removed,
     )
 
 
@@ -424,6 +442,7 @@ def concat(recs: Iterable[Recording]) -> Recording:
         emg_mode=first.emg_mode,
         source=" + ".join(sources),
         note="; ".join(["concatenated, time made continuous", *notes]),
+        folded_rows=sum(r.folded_rows for r in recs),
     )
 
 

@@ -15,7 +15,7 @@ import importlib.util
 import json
 import sys
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from host import labels as lb
 from host import metrics
-from host.datasets import EMG_MODE_RAW, Recording
+from host.datasets import Recording
 from host.firmware import use_firmware
 from host.session import Session
 
@@ -45,14 +45,19 @@ class SessionFrames:
     """A session's 50 Hz feature frames as the device computes them.
 
     ``index[k]`` is the sample that completed frame ``k``; its instruction and device
-    state give the frame's label (``UNLABELLED`` where Table I has no entry)."""
+    state give the frame's label (``UNLABELLED`` where Table I has no entry). ``spec`` is
+    the feature spec (``core.features.spec``) and ``cmap`` the donning calibration the
+    samples went through first (None: as recorded)."""
 
-    X: np.ndarray  # (n, 8) int64
+    X: np.ndarray  # (n, n_features) int64
     index: np.ndarray  # (n,) int
     t_s: np.ndarray  # (n,) time of the completing sample
     labels: np.ndarray  # (n,) int8: 1 OPEN, 0 CLOSE, -1 unlabelled
     scheme: str  # "table1" or "plain"
     name: str
+    instruction: np.ndarray | None = None  # (n,) relax / open / close at each frame
+    spec: dict[str, Any] = field(default_factory=dict)
+    cmap: Any = None
 
     def __len__(self) -> int:
         return int(self.X.shape[0])
@@ -62,27 +67,48 @@ class SessionFrames:
         return self.labels != lb.UNLABELLED
 
 
-def recording_frames(rec: Recording,
-                     window: int = features.DEFAULT_WINDOW) -> tuple[np.ndarray, np.ndarray]:
+def default_spec(emg_mode: int) -> dict[str, Any]:
+    """The paper's feature for an EMG mode: the 200 ms envelope (0x03), the values (0x01)."""
+    return features.spec(features.default_kind(emg_mode))
+
+
+def extractor(spec: dict[str, Any], emg_mode: int) -> Any:
+    """The firmware's extractor for ``spec``; Refused if the device could not run it."""
+    try:
+        return features.from_spec(spec, emg_mode)
+    except ValueError as e:
+        raise Refused(f"feature spec {spec}: {e}") from None
+
+
+def recording_frames(rec: Recording, spec: dict[str, Any] | None = None,
+                     cmap: Any = None) -> tuple[np.ndarray, np.ndarray]:
     """(X, index): the firmware's feature vectors for a recording and, for each, the
-    sample that completed it. Mode 0x03 goes through ``core.features.raw_to_frames``;
-    mode 0x01 frames are the features already."""
-    if rec.emg_mode == EMG_MODE_RAW:
-        rows, last = features.raw_to_frames(rec.emg.tolist(), window)
-        X = np.asarray(rows, dtype=np.int64).reshape(-1, features.CHANNELS)
-        return X, np.asarray(last, dtype=np.int64)
-    return rec.emg.astype(np.int64), np.arange(len(rec), dtype=np.int64)
+    sample that completed it, exactly as the device computes them: every sample through
+    the donning calibration ``cmap`` (``core.donning.ChannelMap``) if given, then the
+    extractor ``spec`` asks for (default: the paper's feature of the recording's mode)."""
+    sp = default_spec(rec.emg_mode) if spec is None else spec
+    ex = extractor(sp, rec.emg_mode)
+    rows = rec.emg.tolist()
+    if cmap is not None and not cmap.identity:
+        rows = [list(cmap.apply(r)) for r in rows]
+    out, last = features.run(ex, rows)
+    X = np.asarray(out, dtype=np.int64).reshape(-1, ex.n_features)
+    return X, np.asarray(last, dtype=np.int64)
 
 
-def session_frames(session: Session, scheme: str = "auto") -> SessionFrames:
-    X, idx = recording_frames(session.rec)
+def session_frames(session: Session, scheme: str = "auto", spec: dict[str, Any] | None = None,
+                   cmap: Any = None) -> SessionFrames:
+    sp = default_spec(session.rec.emg_mode) if spec is None else spec
+    X, idx = recording_frames(session.rec, sp, cmap)
     dev = session.device if session.has_device else None
     try:
         labs, used = lb.label(session.instruction, dev, scheme)
     except ValueError as e:
         raise Refused(f"{session.rec.source}: {e}") from None
     return SessionFrames(X=X, index=idx, t_s=session.rec.t_s[idx], labels=labs[idx],
-                         scheme=used, name=session.name)
+                         scheme=used, name=session.name,
+                         instruction=session.instruction[idx].astype(np.int8), spec=dict(sp),
+                         cmap=cmap)
 
 
 # ------------------------------------------------------------------- firmware intent
@@ -158,13 +184,42 @@ def commands_for(p_open2: np.ndarray, full: np.ndarray, l_open: int, l_close: in
     """Commands from a filtered stream under one threshold pair, with the firmware's
     ``Thresholds.decide`` and Intent's rule (hold CLOSE until the window is full). Equal to
     :func:`run_intent` with those thresholds (checked in ``tests/test_thresholds.py``);
-    used by the threshold grid, which filters once and thresholds many times."""
+    used by the threshold grid, which filters once and thresholds many times.
+
+    ``decide(p2, previous)`` is asked once per distinct p2 and previous command; a value
+    it answers CLOSE (or OPEN) whatever the previous command sets the command, one it
+    answers with the previous command holds it, so the stream is a forward fill of the
+    set frames (a value whose answer depended on the previous command any other way would
+    need the frame-by-frame loop, which is then used)."""
+    p2 = np.asarray(p_open2, dtype=np.int64)
+    ok = np.asarray(full, dtype=bool)
+    out = np.full(p2.size, intent.CLOSE, dtype=np.int8)
+    if p2.size == 0:
+        return out
     decide = intent.Thresholds(l_open, l_close).decide
-    out = np.empty(len(p_open2), dtype=np.int8)
+    values, inv = np.unique(p2, return_inverse=True)
+    sets = np.full(values.size, -1, dtype=np.int8)  # -1: holds the previous command
+    for k, v in enumerate(values.tolist()):
+        a, b = decide(v, intent.CLOSE), decide(v, intent.OPEN)
+        if a == b:
+            sets[k] = a
+        elif (a, b) != (intent.CLOSE, intent.OPEN):
+            return _commands_loop(p2, ok, decide)
+    s = np.where(ok, sets[inv.reshape(-1)], -1)
+    idx = np.where(s >= 0, np.arange(s.size), -1)
+    np.maximum.accumulate(idx, out=idx)
+    have = idx >= 0
+    out[have] = s[idx[have]]
+    return out
+
+
+def _commands_loop(p2: np.ndarray, ok: np.ndarray, decide: Callable[[int, int], int]
+                   ) -> np.ndarray:
+    out = np.empty(len(p2), dtype=np.int8)
     cmd = intent.CLOSE
-    for k, (p2, f) in enumerate(zip(p_open2.tolist(), full.tolist(), strict=True)):
+    for k, (v, f) in enumerate(zip(p2.tolist(), ok.tolist(), strict=True)):
         if f:
-            cmd = decide(p2, cmd)
+            cmd = decide(v, cmd)
         out[k] = cmd
     return out
 
@@ -185,26 +240,7 @@ def ground_truth(rec: Recording, t0_us: int, t_us: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------- scoring
 
 
-def sustained_spurious(cmd: np.ndarray, gt: np.ndarray, t_s: np.ndarray,
-                       window_s: float = metrics.WINDOW_S) -> np.ndarray:
-    """Command changes *away from* the ground truth while the intent is sustained: at
-    least ``window_s`` after the latest ground-truth change (or the start of the record).
-    What the paper's thresholds must avoid ("no spurious errors during sustained hand
-    commands"). Late but correct changes are not counted here (they cost a correct
-    event instead)."""
-    c = np.asarray(cmd)
-    g = np.asarray(gt)
-    t = np.asarray(t_s, dtype=np.float64)
-    if c.size < 2:
-        return np.zeros(0, dtype=np.int64)
-    ch = np.flatnonzero(c[1:] != c[:-1]) + 1
-    ch = ch[c[ch] != g[ch]]
-    if ch.size == 0:
-        return ch.astype(np.int64)
-    gch = np.flatnonzero(g[1:] != g[:-1]) + 1
-    k = np.searchsorted(gch, ch, side="right") - 1
-    since = np.where(k >= 0, t[ch] - t[gch[np.maximum(k, 0)]], t[ch] - t[0])
-    return ch[since >= window_s - 1e-9].astype(np.int64)
+sustained_spurious = metrics.sustained_spurious  # one implementation (host.metrics)
 
 
 def score(cmd: np.ndarray, frame_labels: np.ndarray, t_s: np.ndarray) -> dict[str, Any]:
@@ -224,7 +260,7 @@ def score(cmd: np.ndarray, frame_labels: np.ndarray, t_s: np.ndarray) -> dict[st
          "correct": r.correct, "latency_s": r.latency_s, "reason": r.reason}
         for r in rep.results
     ]
-    sus = sustained_spurious(c, g, t)
+    sus = metrics.sustained_spurious(c, g, t)
     s["n_sustained_spurious"] = int(sus.size)
     s["sustained_spurious_per_min"] = sus.size / (float(s["duration_s"]) / 60.0)
     s["n_unlabelled_frames"] = int((~keep).sum())
@@ -256,6 +292,16 @@ class ModelPackage:
     @property
     def emg_mode(self) -> int | None:
         return (self.manifest.get("features") or {}).get("emg_mode")
+
+    @property
+    def spec(self) -> dict[str, Any]:
+        """The feature spec the model was trained on (what the device computes for it)."""
+        return dict(self.manifest.get("features") or {})
+
+    @property
+    def reference(self) -> list | None:
+        """The training donning's calibration figures (``core.donning``), if it has them."""
+        return self.manifest.get("donning_reference")
 
 
 def load_package(path: str | Path) -> ModelPackage:
@@ -324,14 +370,15 @@ class Evaluation:
 
 
 def evaluate(pkg: ModelPackage, session: Session, *, l_open: int | None = None,
-             l_close: int | None = None, scheme: str = "auto",
+             l_close: int | None = None, scheme: str = "auto", cmap: Any = None,
              progress: bool | None = False) -> Evaluation:
-    """Run a model package over a session on the firmware's intent code and score it.
-    ``l_open`` / ``l_close`` (permille) override the package's thresholds."""
+    """Run a model package over a session on the firmware's feature and intent code and
+    score it. ``l_open`` / ``l_close`` (permille) override the package's thresholds;
+    ``cmap`` is the donning calibration the device applies (``core.donning.ChannelMap``)."""
     if pkg.emg_mode is not None and pkg.emg_mode != session.rec.emg_mode:
         raise Refused(f"model expects EMG mode {pkg.emg_mode:#04x}, session "
                       f"{session.name} is mode {session.rec.emg_mode:#04x}")
-    fr = session_frames(session, scheme)
+    fr = session_frames(session, scheme, pkg.spec or None, cmap)
     if len(fr) < 2:
         raise Refused(f"session {session.name} is too short to make feature frames")
     lo = pkg.l_open if l_open is None else int(l_open)

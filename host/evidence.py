@@ -1,23 +1,33 @@
-"""Per-participant evidence on the public myo-readings data: within-session and
-cross-session accuracy and correct events for open (wrist extension) against rest and fist.
+"""Per-participant evidence on the public myo-readings data: this project's pipeline, the
+paper's and an LDA peer, within-session and across sessions (a new session is a new
+donning), on the same folds and the same metric code (``host.metrics``).
 
-    python -m host.evidence [--profile esp32s3] [--seed 0] [--out build/evidence]
+    python -m host.evidence [--data DIR] [--profile esp32s3] [--seed 0] [--out build/evidence]
+                            [--pipelines project,paper,lda] [ablation options]
 
-Both use the workbench's own training (plain labelling, forest within the profile's
-limits, L_O / L_C chosen by cross-validation over the training part's open/close cycles)
-and offline evaluation on the firmware's intent code. The test stream is always the
-wrist-extension file then the fist file (rest <-> open, then rest <-> fist: open against
-rest and fist), as the demo streams it.
+Every pipeline trains on the training part only and chooses all its settings by
+cross-validation over that part's cycles (``host.training``, ``host.peers``); the test
+part is only scored. The test stream is the wrist-extension file then the fist file (open
+against rest, then rest against fist: a fist must not open the hand).
 
 * within-session: train on the first half of each of the session's three files (rest,
-  wrist extension, fist), test on the second halves of the extension and fist files;
-* cross-session: train on a whole session (all three files), test on each of the
-  participant's other two sessions (the armband was taken off and put back between
-  sessions).
+  wrist extension, fist), test on the second halves of the extension and fist files (the
+  same donning: no calibration);
+* cross-session (leave-one-session-out pairs): train on a whole session (all three
+  files), test on each of the participant's other two sessions. The armband was taken
+  off and put back between sessions, so this project calibrates each test session's
+  donning first (``core.donning``): 5 s of its rest file, its extension file's first rest
+  + extension cycle and its fist file's first rest + fist cycle (10 s each) are the
+  calibration, and the stream scored starts after them (at 10 s in both files). Every
+  pipeline is scored on that same stream.
 
-Class probabilities come from scikit-learn's ``predict_proba`` (batched) and then go
-through the firmware's classifier adapter, median filter and thresholds; the generated
-package's probabilities differ from these by an ulp at most (codegen/export.py).
+Ablation options replace one part of this project's pipeline (``--features envelope``,
+``--gains none|global``, ``--no-rotate``, ``--forest fixed``, ``--margin 0``) and
+``--rotate-test K`` rotates every cross-session test donning by K electrodes (what a band
+put on K pods round would record). Class probabilities come from scikit-learn's
+``predict_proba`` (batched) and then go through the firmware's classifier adapter,
+median filter and thresholds; the package the CLI exports decides the same on every
+frame (codegen/export.py checks it under MicroPython).
 """
 
 from __future__ import annotations
@@ -27,21 +37,34 @@ import json
 import sys
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from tqdm import tqdm
 
 from host import datasets as ds
+from host import donning as dn
 from host import evaluate as ev
+from host import metrics, peers, training
 from host import session as se
 from host import thresholds as th
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "myo-readings"
+PIPELINES = ("project", "paper", "lda")
+CAL_REST_S = 5.0  # of the rest file
+CAL_CYCLE_S = 10.0  # first rest + gesture of the extension and fist files
+GOALS = {"cross_correct": 0.92, "cross_latency_s": 0.35, "cross_spurious_per_min": 1.0,
+         "within_correct": 0.97}
 
 
-def _stream(parts: list[ds.Recording], meta: dict[str, Any]) -> se.Session:
+def _session(parts: list[ds.Recording], meta: dict[str, Any]) -> se.Session:
     return se.from_recording(ds.concat(parts), meta)
+
+
+def _meta(folder: Path, suffix: str = "") -> dict[str, Any]:
+    return {"subject": folder.name.split("-")[0], "name": folder.name + suffix}
 
 
 def within_split(folder: Path) -> tuple[se.Session, se.Session]:
@@ -54,89 +77,267 @@ def within_split(folder: Path) -> tuple[se.Session, se.Session]:
         train.append(ds.slice_time(r, 0.0, cut))
         if g != ds.MYO_READINGS_REST:
             test.append(ds.slice_time(r, cut, r.duration_s + 1.0))
-    meta = {"subject": folder.name.split("-")[0], "name": folder.name}
-    return _stream(train, meta), _stream(test, meta)
+    return _session(train, _meta(folder, " 1st half")), _session(test, _meta(folder, " 2nd half"))
 
 
-def open_stream(folder: Path) -> se.Session:
-    """The whole wrist-extension file, then the whole fist file."""
+def donning_split(folder: Path) -> tuple[se.Session, se.Session]:
+    """(calibration, test stream) of a session met as a new donning (module docstring)."""
     files = ds.load_myo_readings_session(folder)
-    return _stream([files[ds.MYO_READINGS_WRIST_EXTENSION], files[ds.MYO_READINGS_FIST]],
-                   {"subject": folder.name.split("-")[0], "name": folder.name})
+    ext, fist = files[ds.MYO_READINGS_WRIST_EXTENSION], files[ds.MYO_READINGS_FIST]
+    cal = [ds.slice_time(files[ds.MYO_READINGS_REST], 0.0, CAL_REST_S),
+           ds.slice_time(ext, 0.0, CAL_CYCLE_S), ds.slice_time(fist, 0.0, CAL_CYCLE_S)]
+    test = [ds.slice_time(ext, CAL_CYCLE_S, ext.duration_s + 1.0),
+            ds.slice_time(fist, CAL_CYCLE_S, fist.duration_s + 1.0)]
+    return _session(cal, _meta(folder, " calibration")), _session(test, _meta(folder))
 
 
-def train_on(session: se.Session, limits: th.Limits, seed: int) -> th.Trained:
-    return th.train([ev.session_frames(session)], limits, seed=seed, progress=False)
+def whole(folder: Path) -> se.Session:
+    return se.load_myo_folder(folder)
 
 
-def score_on(tr: th.Trained, session: se.Session) -> dict[str, Any]:
-    fr = ev.session_frames(session)
-    run = ev.run_intent_proba(tr.model.predict_proba(fr.X), tr.open_index, tr.l_open,
-                              tr.l_close)
-    m = ev.score(run.command, fr.labels, fr.t_s)
-    return {"accuracy": m["accuracy"], "n_frames": m["n_frames"], "correct": m["n_correct"],
-            "events": m["n_events"], "median_latency_s": m["median_latency_s"],
-            "spurious_per_min": m["spurious_changes_per_min"],
-            "l_open": tr.l_open, "l_close": tr.l_close}
+# ------------------------------------------------------------------------- pipelines
 
 
-def run(data: Path, profile: str, seed: int, progress: bool | None = None) -> dict[str, Any]:
+Scorer = Callable[[se.Session, se.Session | None], dict[str, Any]]
+WARMUP_S = 1.0  # longest feature window (0.2 s) + the median filter (0.5 s), with margin
+
+
+def _start(test: se.Session) -> float:
+    return float(test.rec.t_s[0]) + WARMUP_S
+
+
+def _scored(cmd: np.ndarray, fr: ev.SessionFrames, start_s: float) -> dict[str, Any]:
+    """Scores from ``start_s`` on: every pipeline's filter is full there whatever its
+    feature window, so all are judged on the same frames and the same events."""
+    keep = fr.t_s >= start_s - 1e-9
+    m = ev.score(cmd[keep], fr.labels[keep], fr.t_s[keep])
+    return {k: m[k] for k in ("n_frames", "duration_s", "accuracy", "n_events", "n_correct",
+                              "latencies_s", "median_latency_s", "n_spurious_changes",
+                              "spurious_changes_per_min", "confusion",
+                              "n_sustained_spurious")}
+
+
+def project(train: se.Session, profile: str, opts: training.Options, forest: str,
+            rotate_test: int = 0) -> tuple[dict[str, Any], Scorer]:
     limits = th.Limits.for_profile(profile)
+    if forest == "fixed":  # the pre-issue-10 forest: 10 trees, depth 8, 800 nodes
+        opts = training.Options(**{**opts.__dict__, "trees": (10,), "leaves": (40,),
+                                   "base_trees": 10, "base_leaves": 40})
+        limits = th.Limits(10, 8, 800)
+    tr = training.train([train], limits, opts, progress=False)
+
+    def score(test: se.Session, cal: se.Session | None) -> dict[str, Any]:
+        cmap = None
+        info: dict[str, Any] = {}
+        if cal is not None and tr.reference is not None and (opts.gains != "none"
+                                                              or opts.rotate):
+            cmap = dn.calibrate(tr.reference, cal, opts.gains, opts.rotate)
+            info = {"shift": cmap.shift, "gains": list(cmap.gains)}
+        fr = ev.session_frames(test, "auto", tr.spec, cmap)
+        run = ev.run_intent_proba(tr.model.predict_proba(fr.X), tr.open_index, tr.l_open,
+                                  tr.l_close, tr.window)
+        return {**_scored(run.command, fr, _start(test)), "donning": info}
+
+    p = tr.choice.point
+    setting = {"spec": tr.spec, "trees": len(tr.model.estimators_), "leaves": tr.leaves,
+               "nodes": int(sum(t.tree_.node_count for t in tr.model.estimators_)),
+               "l_open": tr.l_open, "l_close": tr.l_close,
+               "median_window_s": tr.median_window_s, "cv_correct": p.correct,
+               "cv_events": p.events, "warning": tr.choice.warning}
+    return setting, score
+
+
+def paper(train: se.Session, seed: int) -> tuple[dict[str, Any], Scorer]:
+    tr = peers.paper_pipeline([train], seed=seed)
+
+    def score(test: se.Session, cal: se.Session | None) -> dict[str, Any]:
+        fr = ev.session_frames(test, "auto", tr.spec)
+        run = ev.run_intent_proba(tr.model.predict_proba(fr.X), tr.open_index, tr.l_open,
+                                  tr.l_close)
+        return _scored(run.command, fr, _start(test))
+
+    return {"spec": tr.spec, "trees": peers.PAPER_TREES, "l_open": tr.l_open,
+            "l_close": tr.l_close, "warning": tr.choice.warning}, score
+
+
+def lda(train: se.Session) -> tuple[dict[str, Any], Scorer]:
+    peer = peers.LdaPeer().fit([train])
+
+    def score(test: se.Session, cal: se.Session | None) -> dict[str, Any]:
+        cmd, fr = peer.commands(test)
+        return _scored(cmd, fr, _start(test))
+
+    return {"spec": peer.spec, "votes": peer.vote}, score
+
+
+# ------------------------------------------------------------------------------- run
+
+
+def _job(a: tuple) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """One training part (a session's first half, or a whole session) for every
+    pipeline, scored on its test streams."""
+    f, kind, others, tests, pipelines, profile, seed, opts, forest, rotate_test = a
+    part = f.name.split("-")[0]
+    if kind == "within":
+        tr_s, te_s = within_split(f)
+        targets: list[tuple[str, se.Session, se.Session | None]] = [(f.name, te_s, None)]
+    else:
+        tr_s = whole(f)
+        targets = [(g.name, tests[g.name][1], tests[g.name][0]) for g in others if g != f]
+    rows, settings = [], []
+    for name in pipelines:
+        t0 = time.perf_counter()
+        if name == "project":
+            setting, scorer = project(tr_s, profile, opts, forest, rotate_test)
+        elif name == "paper":
+            setting, scorer = paper(tr_s, seed)
+        else:
+            setting, scorer = lda(tr_s)
+        settings.append({"pipeline": name, "kind": kind, "train": f.name,
+                         "seconds": round(time.perf_counter() - t0, 1), **setting})
+        for test_name, test, cal in targets:
+            rows.append({"pipeline": name, "participant": part, "kind": kind,
+                         "train": f.name, "test": test_name, **scorer(test, cal)})
+    return rows, settings
+
+
+def run(data: Path, profile: str, seed: int, pipelines: tuple[str, ...],
+        opts: training.Options, forest: str = "search", rotate_test: int = 0,
+        progress: bool | None = None, n_jobs: int = 2) -> dict[str, Any]:
     folders = sorted(p for p in data.iterdir() if p.is_dir())
     by_part: dict[str, list[Path]] = defaultdict(list)
     for f in folders:
         by_part[f.name.split("-")[0]].append(f)
-    within: list[dict[str, Any]] = []
-    cross: list[dict[str, Any]] = []
-    for f in tqdm(folders, desc="sessions", unit="session", disable=progress is False or None):
-        part = f.name.split("-")[0]
-        tr_s, te_s = within_split(f)
-        within.append({"participant": part, "train": f.name, "test": f.name,
-                       **score_on(train_on(tr_s, limits, seed), te_s)})
-        whole = train_on(se.load_myo_folder(f), limits, seed)
-        for g in by_part[part]:
-            if g != f:
-                cross.append({"participant": part, "train": f.name, "test": g.name,
-                              **score_on(whole, open_stream(g))})
-    return {"profile": profile, "limits": limits.as_dict(), "seed": seed,
-            "within": within, "cross": cross,
-            "summary": summarise(within, cross)}
+    tests = {f.name: donning_split(f) for f in folders}
+    if rotate_test:
+        tests = {k: (dn.rotated(c, rotate_test), dn.rotated(t, rotate_test))
+                 for k, (c, t) in tests.items()}
+    jobs = [(f, kind, by_part[f.name.split("-")[0]]) for f in folders
+            for kind in ("within", "cross")]
+    args = [(f, kind, others, tests, pipelines, profile, seed, opts, forest, rotate_test)
+            for f, kind, others in jobs]
+    rows: list[dict[str, Any]] = []
+    settings: list[dict[str, Any]] = []
+    bar = tqdm(total=len(jobs), desc="trainings", unit="train",
+               disable=progress is False or None)
+    if n_jobs > 1:
+        import multiprocessing as mp
+        with mp.get_context("fork").Pool(n_jobs) as pool:
+            for r, st in pool.imap(_job, args):
+                rows += r
+                settings += st
+                bar.update(1)
+    else:
+        for a in args:
+            r, st = _job(a)
+            rows += r
+            settings += st
+            bar.update(1)
+    bar.close()
+    return {"profile": profile, "seed": seed, "pipelines": list(pipelines),
+            "options": {**opts.__dict__, "forest": forest, "rotate_test": rotate_test},
+            "rows": rows, "settings": settings, "summary": summarise(rows)}
 
 
-def _agg(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    n = sum(r["n_frames"] for r in rows)
-    return {"accuracy": sum(r["accuracy"] * r["n_frames"] for r in rows) / n if n else None,
-            "correct": sum(r["correct"] for r in rows), "events": sum(r["events"] for r in rows),
-            "runs": len(rows)}
+def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Pooled figures per pipeline, kind and participant (and over all participants)."""
+    out: dict[str, Any] = {}
+    keys = sorted({(r["pipeline"], r["kind"]) for r in rows})
+    for pipe, kind in keys:
+        sel = [r for r in rows if r["pipeline"] == pipe and r["kind"] == kind]
+        parts = sorted({r["participant"] for r in sel})
+        d = {p: metrics.pooled([r for r in sel if r["participant"] == p]) for p in parts}
+        d["all"] = metrics.pooled(sel)
+        for v in d.values():
+            v.pop("latencies_s", None)
+        out.setdefault(pipe, {})[kind] = d
+    return out
 
 
-def summarise(within: list[dict[str, Any]], cross: list[dict[str, Any]]) -> dict[str, Any]:
-    parts = sorted({r["participant"] for r in within + cross})
-    out = {p: {"within": _agg([r for r in within if r["participant"] == p]),
-               "cross": _agg([r for r in cross if r["participant"] == p])} for p in parts}
-    out["all"] = {"within": _agg(within), "cross": _agg(cross)}
+def _cell(v: dict[str, Any]) -> str:
+    lat = v["median_latency_s"]
+    share = v["n_correct"] / v["n_events"] if v["n_events"] else float("nan")
+    return (f"{v['n_correct']}/{v['n_events']} ({100 * share:.0f} %) | "
+            f"{'n/a' if lat is None else f'{1000 * lat:.0f}'} | "
+            f"{v['spurious_changes_per_min']:.2f} | {100 * v['accuracy']:.1f} %")
+
+
+def goals(res: dict[str, Any]) -> list[str]:
+    """The issue's goals, each with its numbers and met / not met."""
+    s = res["summary"]
+    if "project" not in s:
+        return []
+    out = []
+    cross, within = s["project"].get("cross", {}), s["project"].get("within", {})
+    parts = [p for p in cross if p != "all"]
+    for p in parts:
+        v = cross[p]
+        share = v["n_correct"] / v["n_events"]
+        lat = v["median_latency_s"]
+        ok = (share >= GOALS["cross_correct"] and lat is not None
+              and lat <= GOALS["cross_latency_s"]
+              and v["spurious_changes_per_min"] <= GOALS["cross_spurious_per_min"])
+        out.append(f"- cross-session {p}: {100 * share:.1f} % events (goal >= 92 %), median "
+                   f"latency {1000 * (lat or float('nan')):.0f} ms (<= 350), "
+                   f"{v['spurious_changes_per_min']:.2f} spurious/min (<= 1): "
+                   f"{'met' if ok else 'NOT met'}")
+    if "all" in within:
+        v = within["all"]
+        share = v["n_correct"] / v["n_events"]
+        out.append(f"- within-session pooled: {100 * share:.1f} % events (goal >= 97 %): "
+                   f"{'met' if share >= GOALS['within_correct'] else 'NOT met'}")
+    if "lda" in s and "cross" in s["lda"]:
+        lcross = s["lda"]["cross"]
+        ahead = []
+        for p in [*parts, "all"]:
+            a, b = cross[p], lcross[p]
+            ahead.append((p, a["n_correct"] > b["n_correct"]
+                          and a["spurious_changes_per_min"] < b["spurious_changes_per_min"],
+                          a["n_correct"], b["n_correct"], a["spurious_changes_per_min"],
+                          b["spurious_changes_per_min"]))
+        n = sum(1 for p, ok, *_ in ahead if ok and p != "all")
+        pooled_ok = [ok for p, ok, *_ in ahead if p == "all"][0]
+        detail = "; ".join(f"{p} {a}/{b} events, {c:.2f}/{d:.2f} per min"
+                           for p, _, a, b, c, d in ahead)
+        out.append(f"- ahead of the LDA peer cross-session (correct events and spurious "
+                   f"changes): pooled {'yes' if pooled_ok else 'no'}, {n} of {len(parts)} "
+                   f"participants (goal: pooled and >= 3) -- project/LDA: {detail}")
     return out
 
 
 def markdown(res: dict[str, Any]) -> str:
     s = res["summary"]
-    lines = [
-        "| participant | within-session accuracy | within correct events "
-        "| cross-session accuracy | cross correct events |",
-        "|---|---|---|---|---|",
-    ]
-    for p, v in s.items():
-        w, c = v["within"], v["cross"]
-        lines.append(f"| {p} | {100 * w['accuracy']:.1f} % | {w['correct']}/{w['events']} "
-                     f"| {100 * c['accuracy']:.1f} % | {c['correct']}/{c['events']} |")
-    lines += ["", "| train | test | accuracy | correct events | L_O | L_C |",
-              "|---|---|---|---|---|---|"]
-    for r in res["within"] + res["cross"]:
-        lines.append(f"| {r['train']}{' (1st half)' if r['train'] == r['test'] else ''} "
-                     f"| {r['test']}{' (2nd half)' if r['train'] == r['test'] else ''} "
-                     f"| {100 * r['accuracy']:.1f} % | {r['correct']}/{r['events']} "
-                     f"| {r['l_open'] / 1000:.2f} | {r['l_close'] / 1000:.2f} |")
+    head = ("| participant | pipeline | cross-session correct events | median latency (ms) "
+            "| spurious/min | accuracy | within-session correct events | median latency "
+            "(ms) | spurious/min | accuracy |")
+    lines = [head, "|" + "---|" * 10]
+    parts = sorted({p for pipe in s.values() for kind in pipe.values() for p in kind},
+                   key=lambda p: (p == "all", p))
+    for p in parts:
+        for pipe in res["pipelines"]:
+            d = s.get(pipe, {})
+            c = d.get("cross", {}).get(p)
+            w = d.get("within", {}).get(p)
+            if c is None and w is None:
+                continue
+            lines.append(f"| {p} | {pipe} | {_cell(c) if c else '| | |'} | "
+                         f"{_cell(w) if w else '| | |'} |")
+    g = goals(res)
+    if g:
+        lines += ["", "Goals (issue 10):", *g]
+    lines += ["", "| pipeline | kind | train | test | correct events | median latency (ms) "
+              "| spurious/min | accuracy |", "|---|---|---|---|---|---|---|---|"]
+    for r in res["rows"]:
+        lat = r["median_latency_s"]
+        lines.append(f"| {r['pipeline']} | {r['kind']} | {r['train']} | {r['test']} | "
+                     f"{r['n_correct']}/{r['n_events']} | "
+                     f"{'n/a' if lat is None else f'{1000 * lat:.0f}'} | "
+                     f"{r['spurious_changes_per_min']:.2f} | {100 * r['accuracy']:.1f} % |")
     return "\n".join(lines) + "\n"
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    return tuple(int(v) for v in text.split(",") if v.strip())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -145,12 +346,45 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--profile", default="esp32s3", help="board profile (forest limits)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path("build/evidence"))
+    ap.add_argument("--jobs", type=int, default=2, help="training processes (default 2)")
+    ap.add_argument("--pipelines", default=",".join(PIPELINES),
+                    help=f"comma-separated subset of {','.join(PIPELINES)}")
+    ab = ap.add_argument_group("ablation (this project's pipeline)")
+    ab.add_argument("--features", choices=["td", "envelope"], default="td")
+    ab.add_argument("--windows", type=_ints, default=training.RAW_WINDOWS,
+                    help="raw-sample windows cross-validation may choose (comma-separated)")
+    ab.add_argument("--steps", type=_ints, default=training.RAW_STEPS)
+    ab.add_argument("--gains", choices=list(dn.GAIN_MODES), default="channel")
+    ab.add_argument("--no-rotate", action="store_true")
+    ab.add_argument("--forest", choices=["search", "fixed"], default="search")
+    ab.add_argument("--margin", type=int, default=th.DEFAULT_MARGIN)
+    ab.add_argument("--median-windows", type=lambda t: tuple(float(v) for v in t.split(",")),
+                    default=training.MEDIAN_WINDOWS_S,
+                    help="median filter lengths (s) cross-validation may choose")
+    ab.add_argument("--augment", type=int, default=0,
+                    help="simulated re-donnings added to the training frames")
+    ab.add_argument("--donnings", type=int, default=0,
+                    help="simulated other donnings every held-out cycle is also scored as")
+    ab.add_argument("--rotate-test", type=int, default=0,
+                    help="rotate every cross-session test donning by this many electrodes")
     args = ap.parse_args(argv)
+    pipes = tuple(p for p in args.pipelines.split(",") if p)
+    bad = [p for p in pipes if p not in PIPELINES]
+    if bad:
+        ap.error(f"unknown pipeline(s) {bad}")
+    opts = training.Options(raw_kinds=(args.features,), raw_windows=args.windows,
+                            raw_steps=args.steps, gains=args.gains,
+                            rotate=not args.no_rotate, margin=args.margin, augment=args.augment, median_windows_s=args.median_windows,
+                            donnings=args.donnings,
+                            seed=args.seed).validate()
     t0 = time.perf_counter()
-    res = run(args.data, args.profile, args.seed)
+    res = run(args.data, args.profile, args.seed, pipes, opts, args.forest, args.rotate_test,
+              n_jobs=max(1, args.jobs))
     res["seconds"] = round(time.perf_counter() - t0, 1)
+    res["command"] = "python -m host.evidence " + " ".join(argv if argv is not None
+                                                           else sys.argv[1:])
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "evidence.json").write_text(json.dumps(res, indent=1) + "\n")
+    (args.out / "evidence.json").write_text(json.dumps(res, indent=1, default=str) + "\n")
     md = markdown(res)
     (args.out / "evidence.md").write_text(md)
     print(md)

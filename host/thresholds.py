@@ -1,31 +1,42 @@
-"""Choosing L_O and L_C from the training session alone, by cross-validation over its
+"""Choosing L_O and L_C from the training data alone, by cross-validation over its
 open/close cycles; and the forest, fitted under the board profile's size limits.
 
-Cycles. Labels are forward-filled over unlabelled frames; every run of OPEN frames is one
-cycle, which extends to the middle of the CLOSE runs on either side (the first cycle from
-the start of the stream, the last to its end). So every held-out cycle holds both of its
+Cycles. Labels are forward-filled over unlabelled frames. Every run of a gesture
+instruction -- open, or close where the session has close cues -- is the core of one
+cycle, which extends to the middle of the relax stretches on either side (the first cycle
+from the start of the stream, the last to its end). An open cycle holds both of its
 events, close->open and open->close, with enough close frames before the first for the
-median window to fill. A session (or all training sessions together) needs at least two
-cycles: with one there is nothing to hold out.
+median window to fill; a close cycle holds none (relax and close are both C) and tests
+that a fist does not open the hand. Without instruction codes (or without close cues) the
+cycles are the OPEN runs alone, as before. A training set needs at least two open cycles.
 
-Folds. ``k = min(folds, cycles)``; cycle ``c`` goes to fold ``c % k`` (interleaved, so slow
-drift over a session spreads across folds); ``k == cycles`` is leave-one-cycle-out. For
-each fold a forest is fitted on the labelled frames of the other folds' cycles and
-predicts the held-out cycles; each held-out cycle is run on its own through the
-firmware's classifier adapter and median filter, from an empty window, as the device
-would meet it.
+Folds. ``k = min(folds, open cycles)``; open cycles go to folds round robin (cycle ``c``
+to ``c % k``, interleaved so slow drift spreads across folds), and so do close cycles,
+separately: every fold holds out open and (where there are at least two) close cycles,
+and trains on every class -- rest, open and close -- of the others. For each fold a
+forest is fitted on the labelled frames of the other folds' cycles and predicts the held
+-out cycles; each held-out cycle is run on its own through the firmware's classifier
+adapter and median filter, from an empty window, as the device would meet it.
 
 Grid. For every threshold pair the firmware's ``Thresholds.decide`` turns the filtered
 stream into commands; per pair, over all held-out cycles: events, correct events (850 ms),
 command changes away from the label during sustained intent (>= 850 ms after the last
-label change), mean latency of matched events, accuracy. The choice, lexicographically:
+label change), all spurious changes (the paper's definition, ``host.metrics``), mean
+latency of correct events, accuracy. The choice, lexicographically:
 
-1. no spurious change during sustained intent (if no pair achieves that: the fewest);
-2. most correct events;
-3. lowest mean latency;
-4. highest accuracy;
-5. the more conservative pair (higher L_O, then lower L_C: never hold the hand open
+1. no spurious change during sustained intent, at the pair and at every neighbouring pair
+   of the grid (+- one step in L_O and in L_C);
+2. most correct events at the worst of those neighbours, then at the pair itself;
+3. fewest spurious changes; 4. lowest mean latency; 5. highest accuracy;
+6. the more conservative pair (higher L_O, then lower L_C: never hold the hand open
    against the user).
+
+The neighbourhood (``margin``) keeps the choice off the edge of the good region: another
+donning shifts the forest's probabilities a little, and a pair that only just worked in
+cross-validation is the first to flicker there. When no pair meets rule 1 even on its
+own, ``Choice.warning`` says so and the fallback is documented in the choice: the pairs
+with the fewest sustained-intent spurious changes (neighbourhood first, then own), then
+rules 2-6.
 
 Pairs with L_O + L_C < 1 are left out of the default grid: there both thresholds fire
 together, CLOSE wins, and each is the same rule as a pair with L_O + L_C = 1.
@@ -33,8 +44,8 @@ together, CLOSE wins, and each is the same rule as a pair with L_O + L_C = 1.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -42,26 +53,30 @@ from sklearn.ensemble import RandomForestClassifier
 from tqdm import tqdm
 
 from codegen.export import forest_stats
+from host import datasets as ds
 from host import labels as lb
 from host import metrics
 from host.evaluate import (
+    WINDOW,
     Refused,
     SessionFrames,
     commands_for,
     filtered,
     p_open_permille,
-    sustained_spurious,
 )
 from host.firmware import use_firmware
 
 use_firmware()
 from core import intent, profiles  # noqa: E402
 
-GRID = tuple(range(300, 1000, 50))  # permille: 0.30, 0.35, ..., 0.95
+GRID_STEP = 50
+GRID = tuple(range(300, 1000, GRID_STEP))  # permille: 0.30, 0.35, ..., 0.95
 DEFAULT_FOLDS = 6
+DEFAULT_MARGIN = 1
 MIN_CYCLES = 2
 
-
+Fit = Callable[[np.ndarray, np.ndarray], Any]  # (X, y) -> a fitted model with predict_proba
+Perturb = Callable[[np.ndarray, int], np.ndarray]  # (held-out X, k) -> as donning k sees it
 
 
 def _disable(progress: bool | None) -> bool | None:
@@ -102,20 +117,58 @@ class Limits:
         return {"trees": self.trees, "depth": self.depth, "nodes": self.nodes}
 
 
-def fit_forest(X: np.ndarray, y: np.ndarray, limits: Limits, seed: int) -> RandomForestClassifier:
-    """A seeded random forest that always fits the limits (and so the device)."""
+def fit_forest(X: np.ndarray, y: np.ndarray, limits: Limits, seed: int,
+               leaves: int | None = None) -> RandomForestClassifier:
+    """A seeded random forest that always fits the limits (and so the device): at most
+    ``leaves`` leaves per tree, and never more than the node budget allows. The first n
+    trees of it are exactly the forest of n trees with the same seed (scikit-learn draws
+    the trees' seeds one after the other), which lets cross-validation score every tree
+    count from one fit."""
     classes = np.unique(y)
     if classes.tolist() != [metrics.CLOSE, metrics.OPEN]:
         names = [metrics.LABEL_NAMES.get(int(c), str(c)) for c in classes]
         raise Refused(f"training needs both open and close frames, got only {names}")
+    cap = limits.max_leaf_nodes if leaves is None else min(int(leaves), limits.max_leaf_nodes)
     model = RandomForestClassifier(
-        n_estimators=limits.trees, max_depth=limits.depth,
-        max_leaf_nodes=limits.max_leaf_nodes, random_state=seed, n_jobs=1,
+        n_estimators=limits.trees, max_depth=limits.depth, max_leaf_nodes=max(2, cap),
+        random_state=seed, n_jobs=1,
     ).fit(X, y)
     st = forest_stats(model)
     got = Limits(st["n_estimators"], st["max_depth"], st["n_nodes"])
     assert got.within(limits), (got, limits)
     return model
+
+
+def first_trees(model: RandomForestClassifier, n: int) -> RandomForestClassifier:
+    """The forest of the model's first ``n`` trees (the same object scikit-learn fits for
+    ``n_estimators=n`` and the same seed)."""
+    if not 1 <= n <= len(model.estimators_):
+        raise ValueError(f"first_trees: n must be 1..{len(model.estimators_)}, got {n}")
+    if n == len(model.estimators_):
+        return model
+    out = RandomForestClassifier(**{**model.get_params(), "n_estimators": n})
+    for attr in ("classes_", "n_classes_", "n_features_in_", "n_outputs_", "estimator_"):
+        if hasattr(model, attr):
+            setattr(out, attr, getattr(model, attr))
+    out.estimators_ = model.estimators_[:n]
+    return out
+
+
+def tree_probabilities(model: RandomForestClassifier, X: np.ndarray) -> np.ndarray:
+    """(n frames, trees) P(OPEN) of every tree; the mean of the first n columns is the
+    n-tree forest's ``predict_proba`` (same order of summation as scikit-learn's)."""
+    k = list(model.classes_).index(metrics.OPEN)
+    Xf = np.asarray(X, dtype=np.float32)
+    return np.column_stack([t.predict_proba(Xf)[:, k] for t in model.estimators_])
+
+
+def prefix_proba(per_tree: np.ndarray, n: int) -> np.ndarray:
+    """[P(CLOSE), P(OPEN)] of the first n trees, as scikit-learn's predict_proba adds them."""
+    acc = np.zeros(per_tree.shape[0])
+    for j in range(n):
+        acc += per_tree[:, j]
+    p1 = acc / n
+    return np.column_stack([1.0 - p1, p1])
 
 
 # ------------------------------------------------------------------------------ cycles
@@ -130,20 +183,46 @@ def _ffill(labels: np.ndarray) -> np.ndarray:
     return lab[known[np.maximum(idx, 0)]]
 
 
-def cycle_bounds(labels: np.ndarray) -> list[tuple[int, int]]:
-    """Half-open frame ranges of the open/close cycles (module docstring)."""
+@dataclass(frozen=True)
+class Cycle:
+    """Half-open frame range of one cycle and what its core is ("open" or "close")."""
+
+    start: int
+    stop: int
+    kind: str
+
+
+def cycles(labels: np.ndarray, instruction: np.ndarray | None = None) -> list[Cycle]:
+    """The open and close cycles of a stream (module docstring)."""
     f = _ffill(labels)
     if f.size == 0 or np.all(f == lb.UNLABELLED):
         return []
-    is_open = (f == metrics.OPEN).astype(np.int8)
-    edges = np.diff(np.concatenate([[0], is_open, [0]]))
-    starts = np.flatnonzero(edges == 1)
-    ends = np.flatnonzero(edges == -1)  # exclusive
-    if starts.size == 0:
+    is_open = f == metrics.OPEN
+    core = is_open.astype(np.int8)
+    if instruction is not None:
+        ins = np.asarray(instruction)
+        core = np.where(is_open, 1, np.where((ins == ds.CLOSE) & (f == metrics.CLOSE), 2, 0))
+    runs: list[tuple[int, int, int]] = []  # (start, stop, core code)
+    edges = np.flatnonzero(np.diff(core)) + 1
+    bounds = [0, *edges.tolist(), int(core.size)]
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        if core[a]:
+            if runs and runs[-1][2] == core[a] and runs[-1][1] == a:
+                runs[-1] = (runs[-1][0], b, int(core[a]))
+            else:
+                runs.append((a, b, int(core[a])))
+    if not any(r[2] == 1 for r in runs):
         return []
-    cuts = [0] + [int((ends[k] + starts[k + 1]) // 2) for k in range(starts.size - 1)]
+    cuts = [0] + [(runs[k][1] + runs[k + 1][0]) // 2 for k in range(len(runs) - 1)]
     cuts.append(int(f.size))
-    return list(zip(cuts[:-1], cuts[1:], strict=True))
+    return [Cycle(cuts[k], cuts[k + 1], "open" if runs[k][2] == 1 else "close")
+            for k in range(len(runs))]
+
+
+def cycle_bounds(labels: np.ndarray, instruction: np.ndarray | None = None
+                 ) -> list[tuple[int, int]]:
+    """Half-open frame ranges of the cycles (module docstring)."""
+    return [(c.start, c.stop) for c in cycles(labels, instruction)]
 
 
 # ---------------------------------------------------------------------- cross-validation
@@ -151,17 +230,21 @@ def cycle_bounds(labels: np.ndarray) -> list[tuple[int, int]]:
 
 @dataclass
 class HeldOut:
-    """One held-out cycle: the fold's forest's view of it, filtered by the firmware."""
+    """One held-out cycle: the fold's forest's view of it, filtered by the firmware.
+    ``per_tree`` keeps every tree's P(OPEN), so smaller forests can be scored too."""
 
     stream: int
     start: int
     stop: int
     fold: int
+    kind: str
     t_s: np.ndarray
     labels: np.ndarray
     p_open: np.ndarray
     p_open2: np.ndarray
     full: np.ndarray
+    per_tree: np.ndarray | None = None
+    variant: int = 0  # 0: as recorded; k > 0: the k-th simulated other donning
 
 
 @dataclass
@@ -171,13 +254,37 @@ class CrossValidation:
     limits: Limits
     seed: int
     fold_sizes: list[int] = field(default_factory=list)
+    trees: int = 0  # trees behind p_open (0: not a forest)
+    window: int = WINDOW  # median filter frames behind p_open2
 
     def commands(self, l_open: int, l_close: int) -> list[np.ndarray]:
         return [commands_for(c.p_open2, c.full, l_open, l_close) for c in self.cycles]
 
+    def with_trees(self, n: int) -> CrossValidation:
+        """The same folds scored by the first ``n`` trees of every fold's forest."""
+        out = []
+        for h in self.cycles:
+            if h.per_tree is None:
+                raise ValueError("this cross-validation kept no per-tree probabilities")
+            p = p_open_permille(prefix_proba(h.per_tree, n), 1)
+            p2, full = filtered(p, self.window)
+            out.append(replace(h, p_open=p, p_open2=p2, full=full))
+        return replace(self, cycles=out, trees=n)
+
+    def with_window(self, window: int) -> CrossValidation:
+        """The same held-out probabilities through a median filter of ``window`` frames."""
+        if window < 1:
+            raise ValueError(f"median window must be >= 1 frame, got {window}")
+        out = []
+        for h in self.cycles:
+            p2, full = filtered(h.p_open, window)
+            out.append(replace(h, p_open2=p2, full=full))
+        return replace(self, cycles=out, window=window)
+
 
 def count_cycles(streams: Sequence[SessionFrames]) -> int:
-    return sum(len(cycle_bounds(s.labels)) for s in streams)
+    """Open cycles over all streams (the ones that hold events)."""
+    return sum(1 for s in streams for c in cycles(s.labels, s.instruction) if c.kind == "open")
 
 
 def check_trainable(streams: Sequence[SessionFrames]) -> None:
@@ -198,18 +305,38 @@ def check_trainable(streams: Sequence[SessionFrames]) -> None:
                       f"at least {MIN_CYCLES} (record the protocol twice)")
 
 
+def assign_folds(units: Sequence[Cycle], folds: int) -> tuple[int, list[int]]:
+    """(k, fold of every cycle): open and close cycles round robin, each on its own."""
+    n_open = sum(1 for u in units if u.kind == "open")
+    k = min(folds, n_open)
+    seen = {"open": 0, "close": 0}
+    out = []
+    for u in units:
+        out.append(seen[u.kind] % k)
+        seen[u.kind] += 1
+    return k, out
+
+
 def cross_validate(streams: Sequence[SessionFrames], limits: Limits, seed: int = 0,
-                   folds: int = DEFAULT_FOLDS, progress: bool | None = None) -> CrossValidation:
-    """Fit one forest per fold and filter every held-out cycle (module docstring)."""
+                   folds: int = DEFAULT_FOLDS, progress: bool | None = None,
+                   fit: Fit | None = None, keep_trees: bool = False,
+                   perturb: Perturb | None = None, donnings: int = 0) -> CrossValidation:
+    """Fit one model per fold and filter every held-out cycle (module docstring).
+    ``fit`` defaults to :func:`fit_forest` under ``limits``; ``keep_trees`` keeps every
+    tree's probabilities for :meth:`CrossValidation.with_trees`; with ``perturb``, every
+    held-out cycle is also scored as ``donnings`` simulated other donnings see it
+    (``HeldOut.variant`` 1..donnings), so the grid rewards thresholds that survive them."""
+    if donnings < 0 or (donnings and perturb is None):
+        raise ValueError(f"donnings must be >= 0 and come with perturb, got {donnings}")
     check_trainable(streams)
     if folds < 2:
         raise Refused(f"--folds must be at least 2, got {folds}")
-    bounds = [(s, a, b) for s, fr in enumerate(streams) for a, b in cycle_bounds(fr.labels)]
-    k = min(folds, len(bounds))
-    fold_of = [c % k for c in range(len(bounds))]
+    fitter = fit or (lambda X, y: fit_forest(X, y, limits, seed))
+    units = [(s, c) for s, fr in enumerate(streams) for c in cycles(fr.labels, fr.instruction)]
+    k, fold_of = assign_folds([c for _, c in units], folds)
     member = [np.full(len(fr), -1, dtype=np.int64) for fr in streams]
-    for c, (s, a, b) in enumerate(bounds):
-        member[s][a:b] = fold_of[c]
+    for u, (s, c) in enumerate(units):
+        member[s][c.start:c.stop] = fold_of[u]
     out: list[HeldOut] = []
     sizes: list[int] = []
     for f in tqdm(range(k), desc="cross-validation", unit="fold", leave=False,
@@ -221,20 +348,33 @@ def cross_validate(streams: Sequence[SessionFrames], limits: Limits, seed: int =
             ys.append(fr.labels[m])
         y = np.concatenate(ys)
         try:
-            model = fit_forest(np.concatenate(Xs), y, limits, seed)
+            model = fitter(np.concatenate(Xs), y)
         except Refused as e:
             raise Refused(f"cross-validation fold {f + 1}/{k}: {e}") from None
         sizes.append(int(y.size))
         open_index = list(model.classes_).index(metrics.OPEN)
-        for c, (s, a, b) in enumerate(bounds):
-            if fold_of[c] != f:
+        for u, (s, c) in enumerate(units):
+            if fold_of[u] != f:
                 continue
             fr = streams[s]
-            p = p_open_permille(model.predict_proba(fr.X[a:b]), open_index)
-            p2, full = filtered(p)
-            out.append(HeldOut(s, a, b, f, fr.t_s[a:b], fr.labels[a:b], p, p2, full))
-    out.sort(key=lambda h: (h.stream, h.start))
-    return CrossValidation(cycles=out, folds=k, limits=limits, seed=seed, fold_sizes=sizes)
+            for v in range(donnings + 1):
+                Xh = fr.X[c.start:c.stop]
+                if v:
+                    assert perturb is not None
+                    Xh = perturb(Xh, 1000 * u + v)
+                per_tree = None
+                if keep_trees and isinstance(model, RandomForestClassifier):
+                    per_tree = tree_probabilities(model, Xh)
+                    p = p_open_permille(prefix_proba(per_tree, per_tree.shape[1]), 1)
+                else:
+                    p = p_open_permille(model.predict_proba(Xh), open_index)
+                p2, full = filtered(p)
+                out.append(HeldOut(s, c.start, c.stop, f, c.kind, fr.t_s[c.start:c.stop],
+                                   fr.labels[c.start:c.stop], p, p2, full, per_tree, v))
+    out.sort(key=lambda h: (h.variant, h.stream, h.start))
+    n_trees = limits.trees if fit is None else 0
+    return CrossValidation(cycles=out, folds=k, limits=limits, seed=seed, fold_sizes=sizes,
+                           trees=n_trees)
 
 
 # ------------------------------------------------------------------------------- grid
@@ -249,31 +389,38 @@ class GridPoint:
     sustained_spurious: int
     mean_latency_s: float | None
     accuracy: float
+    spurious: int = 0  # every spurious change (host.metrics), sustained or not
+    minutes: float = 0.0  # of held-out data scored
 
     def as_dict(self) -> dict[str, Any]:
         return {"l_open": self.l_open / intent.Q, "l_close": self.l_close / intent.Q,
                 "events": self.events, "correct": self.correct,
-                "sustained_spurious": self.sustained_spurious,
-                "mean_latency_s": self.mean_latency_s, "accuracy": self.accuracy}
+                "sustained_spurious": self.sustained_spurious, "spurious": self.spurious,
+                "minutes": self.minutes, "mean_latency_s": self.mean_latency_s,
+                "accuracy": self.accuracy}
 
 
 def score_pair(cv: CrossValidation, l_open: int, l_close: int) -> GridPoint:
-    events = correct = spurious = hits = total = 0
+    events = correct = sustained = spurious = hits = total = 0
+    minutes = 0.0
     lat: list[float] = []
     for h, cmd in zip(cv.cycles, cv.commands(l_open, l_close), strict=True):
         keep = h.labels != lb.UNLABELLED
         c, g, t = cmd[keep], h.labels[keep], h.t_s[keep]
         if c.size < 2:
             continue
-        rep = metrics.correct_events(c, g, t)
+        rep, spur, sus = metrics.judge(c, g, t)
         events += rep.n_events
         correct += rep.n_correct
         lat.extend(rep.latencies_s)
-        spurious += int(sustained_spurious(c, g, t).size)
+        sustained += int(sus.size)
+        spurious += int(spur.size)
+        minutes += metrics.duration_s(t) / 60.0
         hits += int(np.sum(c == g))
         total += int(c.size)
-    return GridPoint(l_open, l_close, events, correct, spurious,
-                     float(np.mean(lat)) if lat else None, hits / total if total else 0.0)
+    return GridPoint(l_open, l_close, events, correct, sustained,
+                     float(np.mean(lat)) if lat else None, hits / total if total else 0.0,
+                     spurious, round(minutes, 4))
 
 
 def pairs(l_open: int | None = None, l_close: int | None = None,
@@ -294,35 +441,78 @@ def search(cv: CrossValidation, l_open: int | None = None, l_close: int | None =
         cand, desc="threshold grid", unit="pair", leave=False, disable=_disable(progress))]
 
 
-def _key(p: GridPoint) -> tuple:
-    lat = p.mean_latency_s if p.mean_latency_s is not None else float("inf")
-    return (-p.correct, lat, -p.accuracy, -p.l_open, p.l_close)
-
-
 @dataclass(frozen=True)
 class Choice:
     point: GridPoint
     reason: str
     feasible: int  # pairs without a sustained-intent spurious change
+    robust_correct: int = 0  # correct events at the worst neighbour of the chosen pair
+    robust_sustained: int = 0  # sustained spurious changes at the worst neighbour
+    warning: str | None = None  # set when no pair met the criterion (the fallback was used)
+
+    def key(self) -> tuple:
+        """Order of two choices (e.g. of two forests): smaller is better, by the rules of
+        the module docstring."""
+        p = self.point
+        lat = p.mean_latency_s if p.mean_latency_s is not None else float("inf")
+        return (self.robust_sustained, p.sustained_spurious, -self.robust_correct,
+                -p.correct, p.spurious, lat, -p.accuracy)
 
 
-def choose(points: Sequence[GridPoint]) -> Choice:
-    """The best pair by the rules in the module docstring."""
+def _neighbours(points: Sequence[GridPoint], margin: int, step: int
+                ) -> list[list[GridPoint]]:
+    by = {(p.l_open, p.l_close): p for p in points}
+    out = []
+    for p in points:
+        nb = [by[(p.l_open + i * step, p.l_close + j * step)]
+              for i in range(-margin, margin + 1) for j in range(-margin, margin + 1)
+              if (p.l_open + i * step, p.l_close + j * step) in by]
+        out.append(nb)
+    return out
+
+
+def choose(points: Sequence[GridPoint], margin: int = DEFAULT_MARGIN,
+           step: int = GRID_STEP) -> Choice:
+    """The best pair by the rules in the module docstring (``margin`` grid steps of
+    neighbourhood, 0 for none)."""
     if not points:
         raise Refused("no threshold pair to choose from")
-    feasible = [p for p in points if p.sustained_spurious == 0]
-    if feasible:
-        pool = feasible
-        why = (f"{len(feasible)} of {len(points)} pairs had no spurious change during "
-               "sustained intent; of those, most correct events, then lowest latency")
+    if margin < 0:
+        raise ValueError(f"margin must be >= 0, got {margin}")
+    nbs = _neighbours(points, margin, step)
+    rob_sus = [max(q.sustained_spurious for q in nb) for nb in nbs]
+    rob_ok = [min(q.correct for q in nb) for nb in nbs]
+
+    def key(i: int) -> tuple:
+        p = points[i]
+        lat = p.mean_latency_s if p.mean_latency_s is not None else float("inf")
+        return (rob_sus[i], p.sustained_spurious, -rob_ok[i], -p.correct, p.spurious, lat,
+                -p.accuracy, -p.l_open, p.l_close)
+
+    feasible = sum(1 for p in points if p.sustained_spurious == 0)
+    robust = sum(1 for r in rob_sus if r == 0)
+    best = min(range(len(points)), key=key)
+    warning = None
+    if robust:
+        why = (f"{feasible} of {len(points)} pairs had no spurious change during sustained "
+               f"intent, {robust} with none at their neighbours either (+-{margin} grid "
+               "step); of those, most correct events at the worst neighbour, then at the "
+               "pair, then fewest spurious changes, then lowest latency")
+    elif feasible:
+        why = (f"{feasible} of {len(points)} pairs had no spurious change during sustained "
+               "intent, but each has a neighbour that does; chose among those with the "
+               "fewest at their neighbours, then as usual")
     else:
         least = min(p.sustained_spurious for p in points)
-        pool = [p for p in points if p.sustained_spurious == least]
-        why = (f"no pair avoided spurious changes during sustained intent; chose among the "
-               f"{len(pool)} with the fewest ({least}), most correct events, then lowest "
-               "latency")
-    best = min(pool, key=_key)
-    return Choice(point=best, reason=why, feasible=len(feasible))
+        why = (f"no pair avoided spurious changes during sustained intent (fallback: among "
+               f"the fewest -- {least} at best --, most correct events, then lowest "
+               "latency)")
+        warning = (f"no threshold pair avoided spurious changes during sustained intent in "
+                   f"cross-validation (at best {least}); L_O/L_C are the fallback choice and "
+                   "the device may flicker: record a longer session or check the armband")
+    return Choice(point=points[best], reason=why, feasible=feasible,
+                  robust_correct=rob_ok[best], robust_sustained=rob_sus[best],
+                  warning=warning)
 
 
 # ------------------------------------------------------------------ the whole training
@@ -332,7 +522,7 @@ def choose(points: Sequence[GridPoint]) -> Choice:
 class Trained:
     """A trained model with its thresholds and everything the training report needs."""
 
-    model: RandomForestClassifier
+    model: Any
     streams: list[SessionFrames]
     cv: CrossValidation
     points: list[GridPoint]
@@ -343,6 +533,17 @@ class Trained:
     l_close_source: str
     limits: Limits
     seed: int
+    spec: dict[str, Any] = field(default_factory=dict)
+    reference: list | None = None  # the training donning's calibration means
+    donning: dict[str, Any] = field(default_factory=dict)  # how the device calibrates
+    search: list[dict[str, Any]] = field(default_factory=list)  # every setting CV tried
+    leaves: int | None = None
+    median_window_s: float = WINDOW / 50.0
+
+    @property
+    def window(self) -> int:
+        """Median filter frames at 50 Hz (``core.intent.window_frames``)."""
+        return intent.window_frames(self.median_window_s, 50)
 
     @property
     def open_index(self) -> int:
@@ -352,7 +553,7 @@ class Trained:
         """The held-out cycles of one stream back in time order, at the chosen pair."""
         cyc = [(h, c) for h, c in zip(self.cv.cycles, self.cv.commands(self.l_open,
                                                                        self.l_close),
-                                      strict=True) if h.stream == stream]
+                                      strict=True) if h.stream == stream and h.variant == 0]
         return {
             "t_s": np.concatenate([h.t_s for h, _ in cyc]),
             "labels": np.concatenate([h.labels for h, _ in cyc]),
@@ -362,25 +563,34 @@ class Trained:
         }
 
 
-def train(streams: Sequence[SessionFrames], limits: Limits, *, seed: int = 0,
-          folds: int = DEFAULT_FOLDS, l_open: int | None = None, l_close: int | None = None,
-          grid: Iterable[int] = GRID, progress: bool | None = None) -> Trained:
-    """Label checks, cross-validation over cycles, the threshold grid (or the clinician's
-    values), then the final forest on every labelled frame."""
+def thresholds_for(cv: CrossValidation, l_open: int | None = None,
+                   l_close: int | None = None, grid: Iterable[int] = GRID,
+                   margin: int = DEFAULT_MARGIN, progress: bool | None = None
+                   ) -> tuple[list[GridPoint], Choice]:
     for v, name in ((l_open, "L_O"), (l_close, "L_C")):
         if v is not None and not 0 <= v <= intent.Q:
             raise Refused(f"{name} must be within 0..1, got {v / intent.Q}")
-    streams = list(streams)
-    cv = cross_validate(streams, limits, seed, folds, progress)
     points = search(cv, l_open, l_close, grid, progress)
-    choice = choose(points)
+    return points, choose(points, margin=margin)
+
+
+def train(streams: Sequence[SessionFrames], limits: Limits, *, seed: int = 0,
+          folds: int = DEFAULT_FOLDS, l_open: int | None = None, l_close: int | None = None,
+          grid: Iterable[int] = GRID, margin: int = DEFAULT_MARGIN,
+          progress: bool | None = None, fit: Fit | None = None) -> Trained:
+    """Fixed features and forest: label checks, cross-validation over cycles, the
+    threshold grid (or the clinician's values), then the final model on every labelled
+    frame. (``host.training`` chooses the features and the forest's size first.)"""
+    streams = list(streams)
+    cv = cross_validate(streams, limits, seed, folds, progress, fit)
+    points, choice = thresholds_for(cv, l_open, l_close, grid, margin, progress)
     X = np.concatenate([s.X[s.labelled] for s in streams])
     y = np.concatenate([s.labels[s.labelled] for s in streams])
-    model = fit_forest(X, y, limits, seed)
+    model = (fit or (lambda X_, y_: fit_forest(X_, y_, limits, seed)))(X, y)
     return Trained(
         model=model, streams=streams, cv=cv, points=points, choice=choice,
         l_open=choice.point.l_open, l_close=choice.point.l_close,
         l_open_source="override" if l_open is not None else "cross-validation",
         l_close_source="override" if l_close is not None else "cross-validation",
-        limits=limits, seed=seed,
+        limits=limits, seed=seed, spec=dict(streams[0].spec),
     )

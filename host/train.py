@@ -4,6 +4,7 @@ feature code, labelled in the device's command space, and a seeded random forest
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from sklearn.ensemble import RandomForestClassifier
@@ -11,10 +12,6 @@ from sklearn.ensemble import RandomForestClassifier
 from host import evaluate as ev
 from host import metrics
 from host.datasets import Recording
-from host.firmware import use_firmware
-
-use_firmware()
-from core import features  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -25,10 +22,11 @@ class Frames:
     emg_mode: int
 
 
-def frames(rec: Recording, window: int = features.DEFAULT_WINDOW) -> Frames:
-    """The device's 50 Hz feature frames for a recording, each labelled by the intent at
-    the sample that completed it (plain open / relax+close labelling)."""
-    X, idx = ev.recording_frames(rec, window)
+def frames(rec: Recording, spec: dict[str, Any] | None = None, cmap: Any = None) -> Frames:
+    """The device's 50 Hz feature frames for a recording (``spec``: the feature spec,
+    default the paper's; ``cmap``: a donning calibration map), each labelled by the intent
+    at the sample that completed it (plain open / relax+close labelling)."""
+    X, idx = ev.recording_frames(rec, spec, cmap)
     y = metrics.intent_to_label(rec.intent[idx])
     return Frames(X=X, y=y, t_s=rec.t_s[idx], emg_mode=rec.emg_mode)
 

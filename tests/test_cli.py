@@ -7,6 +7,7 @@ import json
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from host import cli
@@ -89,11 +90,18 @@ def test_train_writes_package_and_report_with_the_chosen_thresholds(work) -> Non
     assert th["chosen"]["sustained_spurious"] == 0
     assert len(th["grid"]) > 50  # how the score moved over the grid
     assert rep["sessions"][0]["labelling"] == "table1"
-    assert rep["cv"]["cycles"] == 2
+    assert rep["cv"]["cycles"] == 4  # the protocol twice: two open and two close cycles
     f = rep["forest"]
-    assert f["n_estimators"] <= 10 and f["max_depth"] <= 8 and f["n_nodes"] <= rep["limits"][
-        "nodes"]
-    assert manifest["features"]["emg_mode"] == ds.EMG_MODE_RAW
+    lim = rep["limits"]
+    assert f["n_estimators"] <= lim["trees"] and f["max_depth"] <= lim["depth"] and \
+        f["n_nodes"] <= lim["nodes"]
+    sp = manifest["features"]
+    assert sp["emg_mode"] == ds.EMG_MODE_RAW and sp["kind"] == "td"
+    assert sp["n_features"] == manifest["n_features"] == 32
+    assert sp["window"] in (16, 24, 40) and sp["step"] in (4, 8)  # chosen by CV
+    stages = {r["stage"] for r in rep["search"]}
+    assert stages == {"features", "forest", "filter"}
+    assert len(manifest["donning_reference"]) == 3  # rest, open, close means
     assert (m / "package" / "model.mpy").exists() or (m / "package" / "forest.bin").exists()
     md = (m / "report.md").read_text()
     assert f"L_O = {th['l_open']:.3f}" in md and "| L_O \\ L_C |" in md
@@ -102,8 +110,14 @@ def test_train_writes_package_and_report_with_the_chosen_thresholds(work) -> Non
 
 
 def test_evaluate_and_report(work) -> None:
-    js = json.loads(work["stdout"][4])  # --json: nothing else on stdout
+    out = json.loads(work["stdout"][4])  # --json: nothing else on stdout
+    js = out["evaluations"]
     assert [j["name"] for j in js] == ["12345-2-protocol", "12345-2"]
+    pooled = out["pooled"]  # per file and over both, by the one metric code
+    assert pooled["n_events"] == sum(j["metrics"]["n_events"] for j in js)
+    assert pooled["n_correct"] == sum(j["metrics"]["n_correct"] for j in js)
+    assert pooled["n_frames"] == sum(j["metrics"]["n_frames"] for j in js)
+    assert json.loads((work["evals"] / "pooled.json").read_text()) == pooled
     assert [j["with_device"] for j in js] == [True, False]
     for j in js:
         m = j["metrics"]
@@ -135,7 +149,7 @@ def test_threshold_override_and_force(work, capsys) -> None:
 
 
 def test_refusals_exit_4_with_the_reason(work, capsys, tmp_path) -> None:
-    code, _, err = run(capsys, "train", work["proto"], "--out", tmp_path / "m", "--trees", "50")
+    code, _, err = run(capsys, "train", work["proto"], "--out", tmp_path / "m", "--trees", "500")
     assert code == cli.EXIT_REFUSED and "exceeds the esp32s3 profile's limits" in err
     code, _, err = run(capsys, "train", work["proto"], "--out", tmp_path / "m", "--l-open", "7")
     assert code == cli.EXIT_REFUSED and "fraction in 0..1" in err
@@ -229,3 +243,68 @@ def test_missing_input_and_missing_model(capsys, tmp_path) -> None:
     assert code == cli.EXIT_INPUT and "no such file" in err
     code, _, err = run(capsys, "evaluate", tmp_path, MYO / "12345-1")
     assert code == cli.EXIT_INPUT and "no model package" in err
+
+
+def _chatemg_with_gaps(path: Path, frames: int = 3000, every: int = 55) -> tuple[int, float]:
+    """Mode 0x01 frames at 50 Hz, each logged on two 100 Hz rows (ChatEMG), with one frame
+    in ``every`` lost: returns (frames kept, seconds spanned)."""
+    rng = np.random.default_rng(0)
+    cols = ",gt,time_elapsed,current_time,current_task," + ",".join(ds.ROAM_EMG_COLUMNS)
+    rows, kept, row, t_last = [cols], 0, 0, 0.0
+    for k in range(frames):
+        if k % every == every - 1:
+            continue  # a dropped frame
+        kept += 1
+        emg = ",".join(str(v) for v in rng.integers(50, 900, 8))
+        gt = 1 if (k // 250) % 2 else 0
+        for r in range(2):
+            t_last = k * 0.02 + r * 0.01
+            rows.append(f"{row},{gt},{t_last:.4f},0,t,{emg}")
+            row += 1
+    path.write_text("\n".join(rows) + "\n")
+    return kept, (frames - 1) * 0.02 + 0.02
+
+
+def test_import_reports_rate_mode_folded_rows_and_the_span(capsys, tmp_path) -> None:
+    p = tmp_path / "p1.csv"
+    kept, span = _chatemg_with_gaps(p)
+    code, out, _ = run(capsys, "import", p)
+    assert code == 0
+    assert f"{kept} rows ({kept} repeated rows folded)" in out
+    assert "EMG mode 0x01 (envelope)" in out
+    assert f"{span:.1f} s" in out  # the time the frames span, not rows / nominal rate
+    assert "50.0 Hz typical step" in out and f"{kept / span:.1f} Hz mean" in out
+    code, out, _ = run(capsys, "import", MYO / "12345-1")
+    assert "EMG mode 0x03 (raw) at 200.0 Hz" in out and "folded" not in out
+    assert "mean" not in out  # no gaps: one rate
+
+
+def test_evaluate_a_file_without_any_label_change(work, capsys) -> None:
+    """The rest file alone: no event at all; this raised IndexError in event scoring."""
+    code, out, err = run(capsys, "-q", "evaluate", work["model"], MYO / "12345-2" / "0.txt")
+    assert code == 0, err
+    assert "correct events 0/0" in out and "median latency n/a" in out
+
+
+def test_cut_and_drop_rounds_for_leave_one_round_out(work, capsys, tmp_path) -> None:
+    m = tmp_path / "m"
+    code, out, err = run(capsys, "-q", "train", work["proto"], work["proto2"], "--out", m,
+                         "--drop", "cycles:3", "--trees", "8", "--window", "24", "--step",
+                         "4")
+    assert code == 0, err
+    rep = json.loads((m / "report.json").read_text())
+    assert [s["name"] for s in rep["sessions"]] == ["12345-1-protocol[-cycles:3]",
+                                                    "12345-2-protocol[-cycles:3]"]
+    code, out, err = run(capsys, "-q", "evaluate", m, work["proto2"], "--cut", "cycles:3",
+                         "--json")
+    assert code == 0, err
+    (one,) = json.loads(out)["evaluations"]
+    assert one["name"] == "12345-2-protocol[cycles:3]" and one["metrics"]["n_events"] == 2
+    code, out, err = run(capsys, "-q", "evaluate", m, work["proto2"], "--cut", "50%:",
+                         "--cut", ":60")
+    assert code == 0, err
+    assert "12345-2-protocol[50%:][:60]" in out and "pooled over 1 file(s)" in out
+    code, _, err = run(capsys, "evaluate", m, work["proto2"], "--cut", "cycles:99")
+    assert code == cli.EXIT_REFUSED and "has 6 cycles" in err
+    code, _, err = run(capsys, "evaluate", m, work["proto2"], "--cut", "9:3")
+    assert code == cli.EXIT_REFUSED and "end must come after" in err

@@ -7,7 +7,7 @@ from tests.mpcases import MICROPYTHON, cases, run_case, run_micropython
 
 MODULES = [
     "myo_cases", "intent_cases", "control_cases", "app_cases", "hx711_cases", "alloc_cases",
-    "frames_cases", "forest_cases", "calibrate_cases",
+    "frames_cases", "forest_cases", "calibrate_cases", "features_cases", "donning_cases",
 ]
 PAIRS = [(m, n) for m in MODULES for n in cases(m)]
 

@@ -17,7 +17,9 @@ from host.metrics import (
     intent_to_label,
     spurious_changes,
     spurious_changes_per_minute,
+    pooled,
     summary,
+    sustained_spurious,
 )
 
 RATE = 50.0  # frames per second, like the device's 50 Hz frames
@@ -86,8 +88,8 @@ def test_late_by_900ms_is_not_correct() -> None:
     rep = correct_events(cmd, GT, T)
     assert (rep.n_events, rep.n_correct) == (2, 0)
     assert [r.latency_s for r in rep.results] == [None, None]
-    assert [r.reason for r in rep.results] == ["missed", "missed"]
-    # both late changes are spurious
+    assert [r.reason for r in rep.results] == ["late", "late"]
+    # both late changes are spurious: neither is a switch within the window
     assert spurious_changes(cmd, GT, T).tolist() == [145, 245]
 
 
@@ -102,19 +104,22 @@ def test_window_boundary_is_inclusive() -> None:
     assert r1.n_correct == 1
     assert r1.results[0].latency_s == pytest.approx(0.85)
     assert r2.n_correct == 0
-    assert r2.results[0].reason == "missed"
+    assert r2.results[0].reason == "late"
     # a custom window
     assert correct_events(past_edge, gt, t, window_s=0.86).n_correct == 1
 
 
-def test_early_anticipation_is_not_a_correct_event() -> None:
-    # command goes OPEN 10 frames before the gt change and stays: no predicted event
+def test_already_equal_at_the_change_is_correct_at_0_ms() -> None:
+    # DESIGN: "A command already equal at the change is correct at 0 ms." The command
+    # goes OPEN 10 frames before the gt change and stays: correct, latency 0; its change
+    # came before any label change, so it is no event's switch: spurious
     cmd = seq((CLOSE, 90), (OPEN, 110), (CLOSE, 100))
     rep = correct_events(cmd, GT, T)
     first, second = rep.results
-    assert (first.correct, first.latency_s, first.reason) == (False, None, "already_at_label")
-    assert (second.correct, second.latency_s) == (True, 0.0)
-    assert rep.n_correct == 1
+    assert (first.correct, first.latency_s, first.reason) == (True, 0.0, "ok")
+    assert (first.settle_index, first.switch_index) == (100, None)
+    assert (second.correct, second.latency_s, second.switch_index) == (True, 0.0, 200)
+    assert rep.n_correct == 2
     assert spurious_changes(cmd, GT, T).tolist() == [90]
     assert accuracy(cmd, GT) == pytest.approx(290 / 300)
 
@@ -125,15 +130,16 @@ def test_anticipation_then_dip_then_return_within_window_is_correct() -> None:
     rep = correct_events(cmd, GT, T)
     assert rep.results[0].correct is True
     assert rep.results[0].latency_s == pytest.approx(0.2)
-    assert rep.results[0].match_index == 110
+    assert rep.results[0].settle_index == rep.results[0].switch_index == 110
     assert spurious_changes(cmd, GT, T).tolist() == [95, 102]
 
 
-def test_stuck_command_gets_no_event() -> None:
+def test_stuck_command_misses_the_open_and_is_right_about_the_close() -> None:
     cmd = np.full(GT.size, CLOSE, dtype=np.int8)
     rep = correct_events(cmd, GT, T)
-    assert [r.reason for r in rep.results] == ["missed", "already_at_label"]
-    assert rep.n_correct == 0
+    assert [r.reason for r in rep.results] == ["missed", "ok"]
+    assert rep.latencies_s == [0.0]  # the close: already equal at the change
+    assert rep.n_correct == 1
     assert accuracy(cmd, GT) == pytest.approx(200 / 300)
 
 
@@ -142,19 +148,24 @@ def test_flicker_after_reaching_label() -> None:
     cmd = seq((CLOSE, 110), (OPEN, 40), (CLOSE, 2), (OPEN, 48), (CLOSE, 100))
     rep = correct_events(cmd, GT, T)
     first, second = rep.results
-    assert (first.correct, first.reason) == (False, "left_label")
-    assert first.latency_s == pytest.approx(0.2)  # latency is still reported
+    # it stays OPEN only from 152 (1.04 s): the label was reached in the window but
+    # not held; a failed event has no latency
+    assert (first.correct, first.reason, first.latency_s) == (False, "left_label", None)
+    assert first.switch_index == 110
     assert second.correct is True
     assert rep.n_correct == 1
     assert spurious_changes(cmd, GT, T).tolist() == [150, 152]
 
 
-def test_flicker_inside_window_after_reaching_also_fails() -> None:
-    # reaches at 105, leaves at 108, comes back at 112: all inside 0.85 s, still not held
+def test_flicker_inside_the_window_settles_at_the_return() -> None:
+    # reaches at 105, leaves at 108, comes back at 112 (0.24 s) and stays: equal to the
+    # label at a frame inside the window and from there to the next change: correct at
+    # 0.24 s. Only the first switch (105) is the event's; 108 and 112 are spurious
     cmd = seq((CLOSE, 105), (OPEN, 3), (CLOSE, 4), (OPEN, 88), (CLOSE, 100))
     rep = correct_events(cmd, GT, T)
-    assert rep.results[0].reason == "left_label"
-    assert rep.results[0].match_index == 105
+    r = rep.results[0]
+    assert (r.correct, r.reason, r.settle_index, r.switch_index) == (True, "ok", 112, 105)
+    assert r.latency_s == pytest.approx(0.24)
     assert spurious_changes(cmd, GT, T).tolist() == [108, 112]
 
 
@@ -193,7 +204,8 @@ def test_command_change_after_next_event_does_not_count() -> None:
     gt = seq((CLOSE, 100), (OPEN, 20), (CLOSE, 180))
     cmd = seq((CLOSE, 125), (OPEN, 175))
     rep = correct_events(cmd, gt, times(gt.size))
-    assert [r.reason for r in rep.results] == ["missed", "already_at_label"]
+    # the close event: CLOSE at its change but not held (OPEN from 125 to the end)
+    assert [r.reason for r in rep.results] == ["missed", "left_label"]
     assert spurious_changes(cmd, gt, times(gt.size)).tolist() == [125]
 
 
@@ -255,3 +267,68 @@ def test_input_validation() -> None:
         correct_events(np.zeros(3), np.zeros(3), np.array([0.0, 0.02, 0.02]))
     with pytest.raises(ValueError, match="empty"):
         accuracy(np.zeros(0), np.zeros(0))
+
+
+def test_median_latency_is_over_correct_events_only() -> None:
+    # event 1 correct at 0.2 s; event 2 (to CLOSE) comes 1.2 s late: failed, no latency.
+    # Before this rule the CLI printed "0/2 correct, 680 ms" for such records.
+    cmd = seq((CLOSE, 110), (OPEN, 150), (CLOSE, 40))
+    s = summary(cmd, GT, T)
+    assert (s["n_events"], s["n_correct"]) == (2, 1)
+    assert s["latencies_s"] == pytest.approx([0.2])
+    assert s["median_latency_s"] == pytest.approx(0.2)
+    assert s["event_reasons"] == ["ok", "late"]
+    never = summary(seq((CLOSE, 150), (OPEN, 150)), GT, T)  # both events fail
+    assert never["n_correct"] == 0 and never["median_latency_s"] is None
+
+
+def test_only_the_first_switch_to_the_new_label_is_not_spurious() -> None:
+    # to OPEN at 105, back to CLOSE at 120, OPEN again at 125 (all inside the window)
+    # and a CLOSE blip during the sustained open at 170..171
+    cmd = seq((CLOSE, 105), (OPEN, 15), (CLOSE, 5), (OPEN, 45), (CLOSE, 2), (OPEN, 28),
+              (CLOSE, 100))
+    assert spurious_changes(cmd, GT, T).tolist() == [120, 125, 170, 172]
+    assert sustained_spurious(cmd, GT, T).tolist() == [170]  # the only one away from gt
+    # 4 spurious changes in 6 s
+    assert spurious_changes_per_minute(cmd, GT, T) == pytest.approx(40.0)
+
+
+def test_a_switch_belongs_to_its_own_event_only() -> None:
+    # gt OPEN for 0.3 s only; the command opens 0.4 s after the open, i.e. after the gt
+    # has gone back to CLOSE (inside 850 ms of the first change, but in the next span)
+    gt = seq((CLOSE, 100), (OPEN, 15), (CLOSE, 185))
+    cmd = seq((CLOSE, 120), (OPEN, 30), (CLOSE, 150))
+    rep = correct_events(cmd, gt, times(gt.size))
+    assert [r.reason for r in rep.results] == ["missed", "ok"]
+    assert rep.results[1].latency_s == pytest.approx((150 - 115) * DT)
+    # the change to OPEN at 120 is in the CLOSE event's span: spurious; the return to
+    # CLOSE at 150 is that event's switch (0.7 s)
+    assert spurious_changes(cmd, gt, times(gt.size)).tolist() == [120]
+
+
+def test_sustained_spurious_without_any_label_change() -> None:
+    # a record of one label only (a whole rest file): changes away from it count once the
+    # record is window_s old; this raised IndexError in host/evaluate.py before
+    gt = np.zeros(200, dtype=np.int8)
+    cmd = gt.copy()
+    cmd[30:40] = OPEN  # 0.6 s after the start: not yet sustained
+    cmd[100:110] = OPEN  # 2.0 s
+    assert sustained_spurious(cmd, gt, times(200)).tolist() == [100]
+    assert spurious_changes(cmd, gt, times(200)).tolist() == [30, 40, 100, 110]
+    assert sustained_spurious(gt, gt, times(200)).tolist() == []
+
+
+def test_pooled_adds_records_up() -> None:
+    a = summary(seq((CLOSE, 120), (OPEN, 100), (CLOSE, 80)), GT, T)  # 2/2 at 0.4 s
+    b = summary(seq((CLOSE, 110), (OPEN, 150), (CLOSE, 40)), GT, T)  # 1/2 at 0.2 s, 1 spur
+    p = pooled([a, b])
+    assert (p["records"], p["n_frames"], p["n_events"], p["n_correct"]) == (2, 600, 4, 3)
+    assert p["duration_s"] == pytest.approx(12.0)
+    assert p["latencies_s"] == pytest.approx([0.4, 0.4, 0.2])
+    assert p["median_latency_s"] == pytest.approx(0.4)
+    assert p["n_spurious_changes"] == 1
+    assert p["spurious_changes_per_min"] == pytest.approx(5.0)
+    assert p["accuracy"] == pytest.approx((260 + 230) / 600)  # b: 10 + 60 frames off
+    assert p["confusion"] == (np.asarray(a["confusion"]) + np.asarray(b["confusion"])).tolist()
+    with pytest.raises(ValueError, match="nothing to pool"):
+        pooled([])

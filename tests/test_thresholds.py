@@ -184,15 +184,17 @@ def test_forest_fits_the_profile_limits(big, profile) -> None:
 
 
 @pytest.mark.parametrize("profile", sorted(profiles.PROFILES))
-def test_forest_at_the_limits_fits_the_m2cgen_budget(big, tmp_path, profile) -> None:
+def test_forest_at_the_limits_fits_the_model_budget(big, tmp_path, profile) -> None:
     """codegen measures the package's RAM in the unix port against the profile's model
-    budget and refuses more: a forest grown to the limits passes with the m2cgen backend."""
+    budget and refuses more: a forest grown to the limits passes with the backend export
+    picks (m2cgen where it fits, the compact forest past it: esp32s3's limits are sized
+    for the compact backend)."""
     from codegen.export import export_forest
     from hil import demo
     X, y = big
     model = th.fit_forest(X, y, th.Limits.for_profile(profile), seed=1)
     pkg = export_forest(model, tmp_path / "pkg", model_id="limits", profile=profile,
-                        backend="m2cgen", extra_manifest=demo.manifest_extra())
+                        extra_manifest=demo.manifest_extra())
     assert pkg.manifest["budget"]["fits"]
 
 
@@ -201,14 +203,14 @@ def test_forest_at_the_limits_fits_the_m2cgen_budget(big, tmp_path, profile) -> 
 @pytest.mark.parametrize("profile", ["esp32s3"])
 def test_largest_forest_of_the_profile_loads_on_the_device(big, tmp_path, image, profile):
     """The limits are about the device: a forest grown to them boots in the HIL rig at the
-    profile's heap with the model loaded (the m2cgen .mpy backend, the tighter one)."""
+    profile's heap with the model loaded (in the backend export picks for it)."""
     from codegen.export import export_forest
     from hil import demo
     from host.flash import install_emulated
     X, y = big
     model = th.fit_forest(X, y, th.Limits.for_profile(profile), seed=1)
     pkg = export_forest(model, tmp_path / "pkg", model_id="limits", profile=profile,
-                        backend="m2cgen", extra_manifest=demo.manifest_extra())
+                        extra_manifest=demo.manifest_extra())
     flash = install_emulated(image, tmp_path / "flash", pkg.dir,
                              dict(demo.device_config(PlantParams(), 20.0), mode="emg"))
     rec = demo.split_session(MYO / "12345-1").test

@@ -16,8 +16,7 @@ from array import array
 
 from micropython import const
 
-from core import config, faults, intent, link, myo, status, ticks
-from core.features import RawEnvelope
+from core import config, donning, faults, features, intent, link, myo, status, ticks
 from core.log import EventLog
 from core.ringbuf import SLOT, PayloadRing
 from core.safety import Safety
@@ -70,8 +69,13 @@ class App:
         self._s1 = array("l", [0] * myo.CHANNELS)
         self._s2 = array("l", [0] * myo.CHANNELS)
         self.emg_mode = cfg["emg_mode"]
+        # features before a model is loaded (telemetry only): the paper's; the package's
+        # spec replaces them, with the donning calibration its map (core.donning)
         raw = self.emg_mode == myo.EMG_RAW
-        self.envelope = RawEnvelope(cfg["envelope_window"]) if raw else None
+        self.envelope = features.RawEnvelope(cfg["envelope_window"]) if raw else (
+            features.FrameValues())
+        self.cmap = None
+        self.donning = None
         self.bad_payloads = 0
         self.frames = 0
         self._last_frame = None
@@ -133,6 +137,10 @@ class App:
             clf = intent.Classifier(score, manifest["open_index"])
             self.intent = intent.Intent(clf, window, l_open, l_close)
             self.model = manifest.get("model_id", "?")
+            self.envelope = manifest.pop("extractor")
+            self.cmap, self.donning, text = donning.at_boot(cfg, manifest)
+            if text:
+                self.log.event("I", "DONNING", text)
             # what MODEL_INFO reports, not the whole manifest (file list, self-test rows)
             self.manifest = {k: manifest.get(k) for k in link.MODEL_INFO_KEYS}
             self.log.event("I", "MODEL", "loaded %s L_O=%d L_C=%d window=%d" % (
@@ -255,8 +263,8 @@ class App:
             if n < 0:
                 return
             t = ring.t
-            env = self.envelope
-            if env is not None:
+            raw = self.emg_mode == myo.EMG_RAW
+            if raw:
                 err = myo.decode_raw(slot, n, self._s1, self._s2)
             else:
                 err = myo.decode_filtered(slot, n, self._s1)
@@ -266,32 +274,50 @@ class App:
                     ring.char, n, "truncated" if err == myo.TRUNCATED else "oversize"))
                 continue
             self._last_frame = t
-            if env is None:
-                self._frame(self._s1, t)
+            if not raw:
+                self._sample(self._s1, t)
                 continue
             if self.cfg["stream_raw"]:
                 struct.pack_into("<I", self._raw_msg, 0, t)
                 self._raw_msg[4:20] = slot[:16]
                 self.usb.send(link.RAW_EMG, self._raw_msg)
-            if env.push(self._s1):
-                self._frame(env.frame, t)
-            if env.push(self._s2):
-                self._frame(env.frame, t)
+            self._sample(self._s1, t)
+            self._sample(self._s2, t)
 
-    def _frame(self, features, t):
+    def _sample(self, x, t):
+        """One raw sample (mode 0x01: one frame): donning calibration, then features."""
+        d = self.donning
+        if d is not None and d.feed(x, t):  # rest, open, close measured: map from now on
+            self.cmap, level, text = d.finish(self.board.ROOT, self.cfg, self.model)
+            self.donning = None
+            self.envelope.reset()
+            if self.intent is not None:
+                self.intent.reset()
+            self.log.event(level, "DONNING", text)
+        elif d is not None and d.cue >= 0:
+            self.log.event("I", "DONNING", donning.PHASE_NAMES[d.take_cue()])
+            if self.myo is not None:
+                self.myo.cue()
+        cm = self.cmap
+        if cm is not None:
+            x = cm.apply(x)
+        if self.envelope.push(x):
+            self._frame(self.envelope.frame, t)
+
+    def _frame(self, psi, t):
         self.frames += 1
         it = self.intent
         p = p2 = cmd = 0
-        if it is not None:
+        if it is not None and self.donning is None:  # no control while it calibrates
             try:
-                it.step(features)
+                it.step(psi)
                 p, p2, cmd = it.p_open, it.p_open2, it.command
             except Exception as e:  # the model itself is broken: stop trusting it
                 self._drop_model("model failed at run time: %r; button only" % (e,))
         rec = self.tel.pack(
             t, self.frames, p, p2, cmd, self.mode, self.safety.active | self.info,
             self.tendon.x, self.safety.force, self.duty,
-            self.auth.rejected, self.usb.decoder.bad, features,
+            self.auth.rejected, self.usb.decoder.bad, psi,
         )
         wire = self.usb.send(link.TELEMETRY, rec)
         server = self.ble_server

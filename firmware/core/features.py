@@ -1,9 +1,30 @@
-"""Feature extraction: psi_t = (e_1 .. e_8), one vector per 50 Hz frame (paper, IV-A).
+"""Feature extraction: one feature vector psi_t per 50 Hz frame (paper, IV-A), on the
+device, from what the armband streams. The host's training and offline evaluation import
+this module: one implementation of every feature.
 
-Mode 0x01 frames already are the armband's 50 Hz envelope and pass through unchanged.
-Mode 0x03 gives 200 Hz raw samples; the device reduces them to a 50 Hz envelope: per
-channel, the sum of |x| over the last `window` samples, emitted every 4th sample. Sums
-stay integers so the forest's thresholds compare exactly on every platform.
+Kinds (the model package's manifest names one in its feature spec, `spec()`):
+
+* `envelope` (mode 0x03, the paper's): per channel the sum of |x| over the last `window`
+  raw samples; 8 features.
+* `td` (mode 0x03): the classic time-domain set per channel over the last `window` raw
+  samples (Hudgins et al. 1993), 32 features, in blocks of 8 channels:
+      MAV  sum of |x_i|                                   (mean absolute value x window)
+      WL   sum of |x_i - x_{i-1}|                         (waveform length)
+      ZC   count of sign changes with |x_i - x_{i-1}| >= deadband       (zero crossings)
+      SSC  count of slope-sign changes at x_{i-1}, one of its two slopes >= deadband
+  Sums, not means: integers that the forest's thresholds compare exactly everywhere.
+* `frame` (mode 0x01, the paper's): the armband's 50 Hz values as they come; 8 features.
+* `frame_td` (mode 0x01): the values, their sum and their waveform length over the last
+  `window` frames; 24 features. (Zero crossings and slope signs of a rectified envelope
+  carry nothing: it is never negative and already smoothed by the armband.)
+
+Mode 0x03 frames come every DECIMATION raw samples (200 Hz -> 50 Hz) once `window`
+samples were seen; the vector is refreshed every `step` samples (a multiple of
+DECIMATION) and held in between, so the filter downstream always sees 50 Hz.
+
+Every extractor keeps running sums over preallocated rings: `push` is O(channels) and
+allocates nothing (heap-locked in tests/mp/alloc_cases.py). `push(sample)` returns True
+when `frame` holds a new 50 Hz vector; `frame` is reused.
 """
 from array import array
 
@@ -11,14 +32,35 @@ from micropython import const
 
 CHANNELS = const(8)
 DECIMATION = const(4)  # 200 Hz raw -> 50 Hz frames
-DEFAULT_WINDOW = const(40)  # 200 ms of raw samples
+DEFAULT_WINDOW = const(40)  # 200 ms of raw samples: the paper's envelope
+FRAME_HZ = const(50)
+VERSION = const(2)  # of the definitions above; a package for another version is refused
+MAX_WINDOW = const(255)
+MAX_FRAME_WINDOW = const(64)  # 64 x 65535 stays inside the forest's 24-bit feature range
+MAX_DEADBAND = const(64)
+MAX_STEP = const(64)
+
+ENVELOPE = "envelope"
+TD = "td"
+FRAME = "frame"
+FRAME_TD = "frame_td"
+EMG_RAW = const(0x03)
+EMG_FILTERED = const(0x01)
+MODE_OF = {ENVELOPE: EMG_RAW, TD: EMG_RAW, FRAME: EMG_FILTERED, FRAME_TD: EMG_FILTERED}
+BLOCKS = {ENVELOPE: ("mav",), TD: ("mav", "wl", "zc", "ssc"), FRAME: ("value",),
+          FRAME_TD: ("value", "sum", "wl")}
 
 
 class RawEnvelope:
-    def __init__(self, window=DEFAULT_WINDOW):
-        if window < DECIMATION or window > 255:
+    """The paper's feature in mode 0x03: per channel the sum of |x| over `window` samples."""
+
+    def __init__(self, window=DEFAULT_WINDOW, step=DECIMATION):
+        if window < DECIMATION or window > MAX_WINDOW:
             raise ValueError("envelope window must be 4..255 samples")
+        _check_step(step)
         self.window = window
+        self.step = step
+        self.n_features = CHANNELS
         self._hist = bytearray(window * CHANNELS)  # |x| <= 128 fits a byte
         self._sums = array("l", [0] * CHANNELS)
         self.frame = array("l", [0] * CHANNELS)
@@ -29,6 +71,7 @@ class RawEnvelope:
             self._hist[i] = 0
         for c in range(CHANNELS):
             self._sums[c] = 0
+            self.frame[c] = 0
         self._pos = 0
         self._seen = 0
 
@@ -41,18 +84,290 @@ class RawEnvelope:
             v = sample[c]
             if v < 0:
                 v = -v
+            if v > 255:  # a calibrated sample can exceed int8; the byte ring cannot
+                v = 255
             sums[c] += v - hist[base + c]
             hist[base + c] = v
         self._pos += 1
         if self._pos == self.window:
             self._pos = 0
         self._seen += 1
-        if self._seen < self.window or self._seen % DECIMATION:
+        seen = self._seen
+        if seen < self.window or seen % DECIMATION:
             return False
+        if seen % self.step == 0 or seen - self.window < DECIMATION:
+            frame = self.frame
+            for c in range(CHANNELS):
+                frame[c] = sums[c]
+        return True
+
+
+class RawTD:
+    """MAV, WL, ZC and SSC per channel over the last `window` raw samples (mode 0x03).
+
+    frame = [MAV_0..7, WL_0..7, ZC_0..7, SSC_0..7]. The slope-sign change counted at
+    sample i is the one at x_{i-1} (it needs x_i), so the SSC window lags one sample.
+    Samples before the stream count as 0."""
+
+    def __init__(self, window=24, deadband=2, step=DECIMATION):
+        if window < DECIMATION or window > MAX_WINDOW:
+            raise ValueError("td window must be 4..255 samples")
+        if deadband < 0 or deadband > MAX_DEADBAND:
+            raise ValueError("td deadband must be 0..64")
+        _check_step(step)
+        self.window = window
+        self.deadband = deadband
+        self.step = step
+        self.n_features = 4 * CHANNELS
+        n = window * CHANNELS
+        self._abs = array("H", [0] * n)  # |x| and |dx| of a calibrated sample fit 16 bits
+        self._dif = array("H", [0] * n)
+        self._flags = bytearray(n)  # bit 0 zero crossing, bit 1 slope-sign change
+        self._prev = array("l", [0] * CHANNELS)
+        self._prev2 = array("l", [0] * CHANNELS)
+        self._sums = array("l", [0] * (4 * CHANNELS))
+        self.frame = array("l", [0] * (4 * CHANNELS))
+        self.reset()
+
+    def reset(self):
+        for i in range(len(self._abs)):
+            self._abs[i] = 0
+            self._dif[i] = 0
+            self._flags[i] = 0
+        for c in range(CHANNELS):
+            self._prev[c] = 0
+            self._prev2[c] = 0
+        for k in range(4 * CHANNELS):
+            self._sums[k] = 0
+            self.frame[k] = 0
+        self._pos = 0
+        self._seen = 0
+
+    def push(self, sample):
+        """Add one raw sample; True when self.frame holds a new 50 Hz feature vector."""
+        base = self._pos * CHANNELS
+        sums = self._sums
+        ab = self._abs
+        df = self._dif
+        fl = self._flags
+        prev = self._prev
+        prev2 = self._prev2
+        t = self.deadband
+        for c in range(CHANNELS):
+            x = sample[c]
+            p1 = prev[c]
+            d = x - p1  # slope out of p1
+            e = p1 - prev2[c]  # slope into p1
+            a = x if x >= 0 else -x
+            ad = d if d >= 0 else -d
+            ae = e if e >= 0 else -e
+            if a > 65535:
+                a = 65535
+            if ad > 65535:
+                ad = 65535
+            f = 0
+            if ((x > 0 and p1 < 0) or (x < 0 and p1 > 0)) and ad >= t:
+                f = 1
+            if ((e > 0 and d < 0) or (e < 0 and d > 0)) and (ad >= t or ae >= t):
+                f |= 2
+            i = base + c
+            old = fl[i]
+            sums[c] += a - ab[i]
+            sums[CHANNELS + c] += ad - df[i]
+            sums[2 * CHANNELS + c] += (f & 1) - (old & 1)
+            sums[3 * CHANNELS + c] += (f >> 1) - (old >> 1)
+            ab[i] = a
+            df[i] = ad
+            fl[i] = f
+            prev2[c] = p1
+            prev[c] = x
+        self._pos += 1
+        if self._pos == self.window:
+            self._pos = 0
+        self._seen += 1
+        seen = self._seen
+        if seen < self.window or seen % DECIMATION:
+            return False
+        if seen % self.step == 0 or seen - self.window < DECIMATION:
+            frame = self.frame
+            for k in range(4 * CHANNELS):
+                frame[k] = sums[k]
+        return True
+
+
+class FrameValues:
+    """Mode 0x01 as the paper uses it: the armband's 8 values are the features."""
+
+    def __init__(self):
+        self.window = 1
+        self.step = 1
+        self.n_features = CHANNELS
+        self.frame = array("l", [0] * CHANNELS)
+
+    def reset(self):
+        for c in range(CHANNELS):
+            self.frame[c] = 0
+
+    def push(self, values):
         frame = self.frame
         for c in range(CHANNELS):
-            frame[c] = sums[c]
+            frame[c] = values[c]
         return True
+
+
+class FrameTD:
+    """Mode 0x01: the values, their sum and their waveform length over `window` frames.
+
+    frame = [value_0..7, SUM_0..7, WL_0..7]; emitted from the `window`-th frame on."""
+
+    def __init__(self, window=5):
+        if window < 2 or window > MAX_FRAME_WINDOW:
+            raise ValueError("frame_td window must be 2..64 frames")
+        self.window = window
+        self.step = 1
+        self.n_features = 3 * CHANNELS
+        n = window * CHANNELS
+        self._val = array("l", [0] * n)
+        self._dif = array("l", [0] * n)
+        self._prev = array("l", [0] * CHANNELS)
+        self._sums = array("l", [0] * (2 * CHANNELS))
+        self.frame = array("l", [0] * (3 * CHANNELS))
+        self.reset()
+
+    def reset(self):
+        for i in range(len(self._val)):
+            self._val[i] = 0
+            self._dif[i] = 0
+        for c in range(CHANNELS):
+            self._prev[c] = 0
+        for k in range(2 * CHANNELS):
+            self._sums[k] = 0
+        for k in range(3 * CHANNELS):
+            self.frame[k] = 0
+        self._pos = 0
+        self._seen = 0
+
+    def push(self, values):
+        base = self._pos * CHANNELS
+        sums = self._sums
+        val = self._val
+        dif = self._dif
+        prev = self._prev
+        frame = self.frame
+        first = self._seen == 0
+        for c in range(CHANNELS):
+            v = values[c]
+            d = 0 if first else v - prev[c]
+            if d < 0:
+                d = -d
+            i = base + c
+            sums[c] += v - val[i]
+            sums[CHANNELS + c] += d - dif[i]
+            val[i] = v
+            dif[i] = d
+            prev[c] = v
+        self._pos += 1
+        if self._pos == self.window:
+            self._pos = 0
+        self._seen += 1
+        if self._seen < self.window:
+            return False
+        for c in range(CHANNELS):
+            frame[c] = values[c]
+            frame[CHANNELS + c] = sums[c]
+            frame[2 * CHANNELS + c] = sums[CHANNELS + c]
+        return True
+
+
+def _check_step(step):
+    if step < DECIMATION or step > MAX_STEP or step % DECIMATION:
+        raise ValueError("step must be a multiple of 4 samples, 4..64")
+
+
+def n_features(kind):
+    return len(BLOCKS[kind]) * CHANNELS
+
+
+def spec(kind, window=None, deadband=None, step=None):
+    """The manifest's feature spec for one extractor (what `from_spec` builds)."""
+    if kind not in MODE_OF:
+        raise ValueError("unknown feature kind %r" % (kind,))
+    raw = MODE_OF[kind] == EMG_RAW
+    if window is None:
+        window = {ENVELOPE: DEFAULT_WINDOW, TD: 24, FRAME_TD: 5}.get(kind, 1)
+    s = {"emg_mode": MODE_OF[kind], "rate_hz": FRAME_HZ, "channels": list(range(CHANNELS)),
+         "kind": kind, "version": VERSION, "n_features": n_features(kind),
+         "window": window, "step": (DECIMATION if step is None else step) if raw else 1}
+    if kind == TD:
+        s["deadband"] = 2 if deadband is None else deadband
+    if kind == ENVELOPE:
+        s["envelope_window"] = window  # the name format-2 packages before VERSION 2 used
+    return s
+
+
+def default_kind(emg_mode):
+    return ENVELOPE if emg_mode == EMG_RAW else FRAME
+
+
+def from_spec(s, emg_mode):
+    """The extractor a manifest's feature spec asks for, or ValueError saying why this
+    device cannot compute it. A spec without `kind` (packages made before VERSION 2) is
+    the paper's feature of its EMG mode."""
+    if not isinstance(s, dict):
+        raise ValueError("no feature spec")
+    if s.get("emg_mode") != emg_mode:
+        raise ValueError("model wants EMG mode %r, device runs %r" % (s.get("emg_mode"),
+                                                                       emg_mode))
+    if s.get("rate_hz") != FRAME_HZ:
+        raise ValueError("model wants %r Hz frames, device makes %d" % (s.get("rate_hz"),
+                                                                         FRAME_HZ))
+    if s.get("channels") != list(range(CHANNELS)):
+        raise ValueError("model wants channel order %r" % (s.get("channels"),))
+    kind = s.get("kind", default_kind(emg_mode))
+    if kind not in MODE_OF:
+        raise ValueError("unknown feature kind %r" % (kind,))
+    if MODE_OF[kind] != emg_mode:
+        raise ValueError("feature kind %s needs EMG mode %r" % (kind, MODE_OF[kind]))
+    if "kind" in s and s.get("version") != VERSION:
+        raise ValueError("feature definitions v%r, device has v%d" % (s.get("version"),
+                                                                       VERSION))
+    n = s.get("n_features", n_features(kind))
+    if n != n_features(kind):
+        raise ValueError("%s makes %d features, model wants %r" % (kind, n_features(kind), n))
+    window = s.get("window", s.get("envelope_window"))
+    step = s.get("step", DECIMATION)
+    for name, v in (("window", window), ("step", step)):
+        if kind != FRAME and not isinstance(v, int):
+            raise ValueError("feature %s %r is not an integer" % (name, v))
+    if kind == ENVELOPE:
+        if "window" in s and s.get("envelope_window", window) != window:
+            raise ValueError("feature window %r and envelope_window %r differ" % (
+                window, s.get("envelope_window")))
+        return RawEnvelope(window, step)
+    if kind == TD:
+        deadband = s.get("deadband")
+        if not isinstance(deadband, int):
+            raise ValueError("td deadband %r is not an integer" % (deadband,))
+        return RawTD(window, deadband, step)
+    if kind == FRAME:
+        return FrameValues()
+    return FrameTD(window)
+
+
+def run(extractor, samples):
+    """Host helper: every feature vector `extractor` emits for a sequence of samples
+    (raw samples or mode 0x01 frames). Returns (frames, last_index): frames[k] was emitted
+    after samples[last_index[k]]. The extractor is reset first."""
+    extractor.reset()
+    frames = []
+    last = []
+    push = extractor.push
+    frame = extractor.frame
+    for i, s in enumerate(samples):
+        if push(s):
+            frames.append(list(frame))
+            last.append(i)
+    return frames, last
 
 
 def raw_to_frames(samples, window=DEFAULT_WINDOW):
@@ -60,11 +375,4 @@ def raw_to_frames(samples, window=DEFAULT_WINDOW):
 
     Returns (frames, last_index): frames[k] was emitted after samples[last_index[k]].
     """
-    env = RawEnvelope(window)
-    frames = []
-    last = []
-    for i, s in enumerate(samples):
-        if env.push(s):
-            frames.append(list(env.frame))
-            last.append(i)
-    return frames, last
+    return run(RawEnvelope(window), samples)

@@ -5,9 +5,11 @@
     package.old/    the previous package, only while an update is being made current
 
 `load(root, emg_mode)` returns (score, manifest), `score(features)` giving the two class
-probabilities. Any problem (no package, truncated or corrupt file, unknown format, a
-feature spec the running device does not produce, a model that fails its self-test)
-raises ModelError with a reason; the caller records a MODEL fault and runs button-only.
+probabilities and manifest["extractor"] the feature extractor the package's spec asks for.
+Any problem (no package, truncated or corrupt file, unknown format, a feature spec the
+device cannot compute from its EMG mode -- another mode, kind, definitions version, rate,
+channel order, feature count or window --, a model that fails its self-test) raises
+ModelError with a reason; the caller records a MODEL fault and runs button-only.
 
 Updates (host/flash.py, emulated or over mpremote) write `package.new/` beside the
 current package, then `commit(root)` reads every file back against the manifest and only
@@ -21,7 +23,7 @@ import json
 import os
 import sys
 
-from core import config
+from core import donning, features
 from core.config import _join
 
 PACKAGE_DIR = "package"
@@ -29,8 +31,6 @@ STAGING_DIR = "package.new"
 PREVIOUS_DIR = "package.old"
 FORMAT = 2
 BACKENDS = {"m2cgen": "model.mpy", "compact": "forest.bin"}
-FRAME_HZ = 50
-N_FEATURES = 8
 SELF_TEST_TOL = 1e-4  # single-precision ports and m2cgen's 1/n average stay far inside
 
 
@@ -118,25 +118,16 @@ def verify(folder):
     return manifest
 
 
-def check_spec(manifest, emg_mode, envelope_window):
-    """The features the model was trained on must be the ones this device computes."""
-    spec = manifest.get("features")
-    if not isinstance(spec, dict):
-        raise ModelError("manifest has no feature spec")
-    if spec.get("emg_mode") != emg_mode:
-        raise ModelError("model wants EMG mode %r, device runs %r" % (
-            spec.get("emg_mode"), emg_mode))
-    if spec.get("rate_hz") != FRAME_HZ:
-        raise ModelError("model wants %r Hz frames, device makes %d" % (
-            spec.get("rate_hz"), FRAME_HZ))
-    if spec.get("channels") != list(range(N_FEATURES)):
-        raise ModelError("model wants channel order %r" % (spec.get("channels"),))
-    if manifest.get("n_features") != N_FEATURES:
+def check_spec(manifest, emg_mode):
+    """The features the model was trained on must be ones this device computes from the
+    EMG mode it runs (core.features.from_spec says why not). Returns the extractor."""
+    try:
+        ex = features.from_spec(manifest.get("features"), emg_mode)
+    except ValueError as e:
+        raise ModelError(str(e))
+    if manifest.get("n_features") != ex.n_features:
         raise ModelError("model wants %r features, device makes %d" % (
-            manifest.get("n_features"), N_FEATURES))
-    if emg_mode == 0x03 and spec.get("envelope_window") != envelope_window:
-        raise ModelError("model wants a %r-sample envelope, device uses %r" % (
-            spec.get("envelope_window"), envelope_window))
+            manifest.get("n_features"), ex.n_features))
     if manifest.get("classes") != [0, 1] or manifest.get("open_index") not in (0, 1):
         raise ModelError("model classes %r / open_index %r" % (
             manifest.get("classes"), manifest.get("open_index")))
@@ -147,6 +138,13 @@ def check_spec(manifest, emg_mode, envelope_window):
     w = manifest.get("median_window_s")
     if not isinstance(w, (int, float)) or not 0 < w <= 10:
         raise ModelError("median_window_s %r out of range" % (w,))
+    ref = manifest.get("donning_reference")
+    if ref is not None:
+        try:
+            donning.check_means(ref, "donning_reference")
+        except ValueError as e:
+            raise ModelError(str(e))
+    return ex
 
 
 def _import_m2cgen(folder):
@@ -179,19 +177,19 @@ def _load_compact(folder, n):
     return f.score
 
 
-def load(root, emg_mode, envelope_window=None):
-    """Returns (score, manifest). envelope_window: the device's (default: its config)."""
+def load(root, emg_mode):
+    """Returns (score, manifest); manifest["extractor"] is the feature extractor its spec
+    asks for (core.features), built and checked here."""
     folder = current_folder(root)
     manifest = verify(folder)
-    if envelope_window is None:
-        envelope_window = config.load(root)[0]["envelope_window"]
-    check_spec(manifest, emg_mode, envelope_window)
+    ex = check_spec(manifest, emg_mode)
     n = manifest["n_features"]
     if manifest["backend"] == "compact":
         score = _load_compact(folder, n)
     else:
         score = _import_m2cgen(folder)
     _self_test(score, n, manifest.get("self_test"))
+    manifest["extractor"] = ex
     return score, manifest
 
 

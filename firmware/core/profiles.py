@@ -15,7 +15,7 @@
 # above put esp32s3's limit between ~44 KB (1430 nodes, loaded) and ~54 KB (1730, refused).
 PROFILES = {
     "esp32s3": {"heap": 192 * 1024, "flash": 512 * 1024, "model_ram": 40 * 1024,
-                "forest": {"trees": 10, "depth": 8, "nodes": 800}},
+                "forest": {"trees": 64, "depth": 16, "nodes": 5000}},
     "esp32": {"heap": 96 * 1024, "flash": 256 * 1024, "model_ram": 12 * 1024,
               "forest": {"trees": 2, "depth": 4, "nodes": 62}},
 }

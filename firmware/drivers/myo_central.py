@@ -159,6 +159,12 @@ class MyoCentral:
     def streaming(self):
         return self.state == STREAMING
 
+    def cue(self):
+        """A short vibration (a calibration's cue); nothing unless streaming."""
+        if self.state == STREAMING:
+            self._ble.gattc_write(self._conn, self._value[_CMD],
+                                  bytes((myo.CMD_VIBRATE, 1, 1)), 0)
+
     def poll(self, now):
         p = self._pending
         self._pending = 0

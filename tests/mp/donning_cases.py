@@ -1,0 +1,97 @@
+"""core.donning: the channel map, the estimate of a rotation and of gains from the
+calibration's means, the device's own cue procedure. Runs under CPython and MicroPython."""
+from fakeboard import raises
+
+from core import donning
+from core.donning import GAIN_ONE, ChannelMap, Procedure
+
+
+def test_map_shifts_channels_and_scales_with_rounding_half_away_from_zero():
+    m = ChannelMap(1, [256, 512, 128, 256, 256, 256, 256, 64])
+    x = [10, 20, -3, 3, 4, 5, 6, 7]
+    out = list(m.apply(x))
+    # out[c] = g_c * x[c + 1]: 20, -3 * 2, 3 / 2 = 1.5 -> 2, 4, 5, 6, 7, 10 / 4 = 2.5 -> 3
+    assert out == [20, -6, 2, 4, 5, 6, 7, 3]
+    assert list(ChannelMap(0, [128] * 8).apply([-3, 3, -1, 1, 0, 2, -2, 5])) == \
+        [-2, 2, -1, 1, 0, 1, -1, 3]
+    ident = ChannelMap()
+    assert ident.identity and ident.apply(x) is x
+    assert list(ChannelMap(0, [1024] * 8).apply([32000] * 8)) == [32767] * 8  # clamped
+    raises(ValueError, ChannelMap, 8)
+    raises(ValueError, ChannelMap, 0, [256] * 7)
+    raises(ValueError, ChannelMap, 0, [2000] * 8)
+
+
+def _means(open_, close, rest=None, scale=1):
+    rest = rest or [20] * 8
+    return [[v * scale for v in rest], [v * scale for v in open_],
+            [v * scale for v in close]]
+
+
+OPEN = [400, 300, 60, 40, 30, 80, 100, 200]
+CLOSE = [60, 150, 120, 50, 250, 200, 260, 240]
+
+
+def _roll(v, k):
+    return [v[(c - k) % 8] for c in range(8)]  # what electrode c saw, c + k sees
+
+
+def test_estimate_finds_the_rotation_of_a_rotated_band():
+    ref = _means(OPEN, CLOSE)
+    for k in range(8):
+        new = _means(_roll(OPEN, k), _roll(CLOSE, k))
+        m = donning.estimate(ref, new, "none")
+        assert m.shift == k, (k, m.shift)
+        # mapped, the new donning's samples line up with the reference's electrodes
+        assert list(m.apply(_roll(OPEN, k))) == OPEN
+    assert donning.estimate(ref, ref, "channel").identity
+
+
+def test_estimate_gains_per_channel_and_global():
+    ref = _means(OPEN, CLOSE)
+    twice = _means(OPEN, CLOSE, scale=2)  # every electrode reads twice as much
+    assert list(donning.estimate(ref, twice, "channel").gains) == [128] * 8
+    assert list(donning.estimate(ref, twice, "global").gains) == [128] * 8
+    weak = _means(OPEN[:7] + [50], CLOSE[:7] + [60])  # electrode 7 reads a quarter
+    g = list(donning.estimate(ref, weak, "channel", rotate=False).gains)
+    assert g[7] == 1024 and g[:7] == [GAIN_ONE] * 7  # (200 + 240) / (50 + 60) = 4
+    dead = _means(OPEN[:7] + [0], CLOSE[:7] + [0], rest=[20] * 7 + [0])
+    assert donning.estimate(ref, dead, "channel", rotate=False).gains[7] == 1024  # clamped
+    no_close = [ref[0], ref[1], None]
+    assert donning.estimate(no_close, no_close).identity  # open alone is enough
+    raises(ValueError, donning.estimate, ref, [ref[0], None, ref[2]])
+    raises(ValueError, donning.estimate, ref, ref, "sometimes")
+
+
+def test_procedure_cues_and_measures_each_phase_after_the_reaction():
+    p = Procedure()
+    x = [1, -2, 3, -4, 5, -6, 7, -8]
+    cues = []
+    k = 0
+    while not p.feed(x, k * 5000):  # 200 Hz
+        c = p.take_cue()
+        if c >= 0:
+            cues.append((k, c))
+        k += 1
+    assert k == 2400  # 3 + 3 + 2 + 3 + 1 s
+    assert cues == [(0, donning.REST), (600, donning.OPEN), (1200, donning.REST),
+                    (1600, donning.CLOSE), (2200, donning.REST)]
+    # each phase less its first 0.5 s: rest 2.5 + 1.5 + 0.5 s, open 2.5 s, close 2.5 s
+    assert list(p.stats.counts) == [900, 500, 500]
+    assert p.stats.means()[donning.OPEN] == [16 * abs(v) for v in x]
+
+
+def test_at_boot_uses_the_stored_map_of_this_model_only():
+    cfg = {"donning_at_boot": False, "donning_model": "m1", "donning_shift": 2,
+           "donning_gains": [300] * 8}
+    m, run, text = donning.at_boot(cfg, {"model_id": "m1"})
+    assert m.shift == 2 and run is None and "shift 2" in text
+    m, run, _ = donning.at_boot(cfg, {"model_id": "m2"})
+    assert m is None and run is None  # measured against another model's reference
+    cfg["donning_at_boot"] = True
+    m, run, text = donning.at_boot(cfg, {"model_id": "m2"})
+    assert run is None and "no reference" in text
+    ref = _means(OPEN, CLOSE)
+    m, run, _ = donning.at_boot(cfg, {"model_id": "m2", "donning_reference": ref,
+                                      "donning": {"gains": "global", "rotate": True}})
+    assert run is not None and run.gain_mode == "global"
