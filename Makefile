@@ -10,6 +10,10 @@ FLASH   ?= $(BUILD)/flash
 PORT    ?=
 PACKAGE ?=
 RUN_S   ?= 20
+TRAIN   ?=
+TEST    ?=
+CAL     ?=
+DONNING ?=
 
 .PHONY: setup demo replay test bench lint typecheck clean flash run
 
@@ -25,8 +29,12 @@ $(STAMP): requirements.txt pyproject.toml
 demo: $(STAMP)
 	$(PY) -m hil.study --out $(BUILD)/study
 
+# replay: TRAIN=recording TEST=recording [PACKAGE=dir] [CAL=recording | DONNING=1]; else SESSION halves
 replay: $(STAMP)
-	$(PY) -m hil.demo --session $(SESSION) --profile $(PROFILE) --build $(BUILD)/demo
+	$(PY) -m hil.demo --profile $(PROFILE) --build $(BUILD)/demo \
+		$(if $(TEST),--test $(TEST) $(if $(TRAIN),--train $(TRAIN)) \
+		$(if $(CAL),--calibration $(CAL)) $(if $(DONNING),--donning),--session $(SESSION)) \
+		$(if $(PACKAGE),--package $(PACKAGE))
 
 test: $(STAMP)
 	$(PY) -m pytest

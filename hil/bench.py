@@ -19,15 +19,20 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
+from codegen.export import export_forest
 from hil import demo
 from hil.emg_source import Replay
 from hil.rig import HEAPS, MICROPYTHON
+from host import cli, train
+from host import donning as dn
 from host import evaluate as ev
-from host import train
+from host import thresholds as th
 from host.firmware import use_firmware
 
 use_firmware()
-from core import config, myo, profiles  # noqa: E402
+from core import config, features, myo, profiles  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "tests" / "mp" / "bench_pipeline.py"
@@ -37,7 +42,8 @@ FRAME_HZ = 50
 KEYS = (
     "heap", "mpy", "payloads", "frames",
     "frontend_us_per_payload", "intent_us_per_frame", "classify_us_per_frame",
-    "filter_us_per_frame", "intent_alloc_b_per_frame",
+    "filter_us_per_frame", "intent_alloc_b_per_frame", "donning_map_us_per_payload",
+    "features",
     "button_steps", "button_step_us", "button_step_max_us", "button_gc_us",
     "emg_steps", "emg_step_us", "emg_step_max_us", "emg_frames", "emg_frame_step_us",
     "emg_gc_us",
@@ -60,12 +66,14 @@ def write_payloads(rec, path: Path) -> int:
 
 
 def stage_package(package: Path, root: Path) -> Path:
-    """A flash root whose package/ holds only what is flashed (manifest.json, model.mpy):
-    with model.py beside it MicroPython would import the source, not the bytecode."""
+    """A flash root whose package/ holds only what is flashed (manifest.json and the files
+    it lists): with model.py beside it MicroPython would import the source, not the
+    bytecode."""
     dst = root / "package"
     shutil.rmtree(dst, ignore_errors=True)
     dst.mkdir(parents=True)
-    for name in ("manifest.json", "model.mpy"):
+    manifest = json.loads((package / "manifest.json").read_text())
+    for name in ("manifest.json", *manifest["files"]):
         shutil.copy2(package / name, dst / name)
     return root
 
@@ -105,7 +113,7 @@ def run_pipeline(image: Path, root: Path, payloads: Path, heap: str,
 def offline_opens(package: Path, split: demo.Split) -> tuple[int, int]:
     """(OPEN decisions, frames) of the same package and frames under CPython."""
     pkg = ev.load_package(package)
-    X = train.frames(split.test).X
+    X = train.frames(split.test, pkg.spec).X
     cmd = ev.offline_commands(pkg.score, pkg.manifest["open_index"], X, pkg.window,
                               pkg.l_open, pkg.l_close)
     return int(cmd.sum()), len(cmd)
@@ -119,17 +127,46 @@ def model_refusal(flash: Path) -> str | None:
     return refused[-1] if refused else None
 
 
-def run(session: str, profile: str, build: Path, trees: int, depth: int, seed: int,
-        repeat: int) -> dict:
+def worst_package(session: str, profile: str, out: Path, seed: int) -> Path:
+    """The costliest package training may ship for the profile: the time-domain features
+    over the longest window cross-validation may choose, refreshed every frame, and a
+    forest grown to the profile's limits (trees, depth, nodes), trained on the session's
+    first halves with thresholds cross-validated."""
+    from host import evidence, training
+    tr_s, _ = evidence.within_split(demo.resolve(session))
+    sp = features.spec(features.TD, max(training.RAW_WINDOWS), 2, features.DECIMATION)
+    lim = th.Limits.for_profile(profile)
+    streams = [ev.session_frames(tr_s, spec=sp)]
+    tr = th.train(streams, lim, seed=seed, progress=False)
+    X = streams[0].X[streams[0].labelled]
+    y = streams[0].labels[streams[0].labelled].astype(np.int64)
+    pkg = export_forest(tr.model, out, model_id=f"{session}-worst-s{seed}", profile=profile,
+                        train_data=(X, y),
+                        extra_manifest=cli.manifest_extra(
+                            myo.EMG_RAW, tr.l_open, tr.l_close, spec=sp,
+                            reference=dn.means([tr_s])))
+    return pkg.dir
+
+
+def run(session: str, profile: str, build: Path, trees: int | None, depth: int | None,
+        seed: int, repeat: int, forest: str = "limits") -> dict:
     build.mkdir(parents=True, exist_ok=True)
     heap = HEAPS[profile]
     budget = profiles.PROFILES[profile]["heap"]
 
-    # 3, 4: the demo end to end (train, export, image, HIL run) on the profile's heap
+    # 3, 4: the model (worst case at the profile's limits, or the one training chooses),
+    # flashed, and the session's second halves streamed through the HIL rig at the heap
     t0 = time.perf_counter()
-    hil = demo.run(session, profile, build / "hil", trees, depth, seed)
+    from host import evidence
+    if forest == "limits":
+        package = worst_package(session, profile, build / "hil" / "package", seed)
+        hil = demo.replay(package, evidence.within_split(demo.resolve(session))[1],
+                          build / "hil", profile, seed)
+    else:
+        hil = demo.run(session, profile, build / "hil", trees, depth, seed)
+        package = build / "hil" / "package"
     t_hil = time.perf_counter() - t0
-    image, package = build / "hil" / "image", build / "hil" / "package"
+    image = build / "hil" / "image"
 
     # 1, 2: the demo's model.mpy and compiled image, its test stream, inside MicroPython
     split = demo.split_session(demo.DATA / session)
@@ -141,14 +178,17 @@ def run(session: str, profile: str, build: Path, trees: int, depth: int, seed: i
     t_mp = time.perf_counter() - t0
     opens, frames = offline_opens(package, split)
 
-    frame_us = mp["intent_us_per_frame"] + 2 * mp["frontend_us_per_payload"]
+    frame_us = (mp["intent_us_per_frame"] + 2 * mp["frontend_us_per_payload"]
+                + 2 * mp["donning_map_us_per_payload"])
     period_us = 1e6 / config.DEFAULTS["control_hz"]
     frame_period_us = 1e6 / FRAME_HZ
     return {
         "profile": profile,
         "heap_size": heap,
-        "model": hil["session"],
+        "model": hil["model"],
         "model_bytes": hil["model_bytes"],
+        "forest": {k: json.loads((package / "manifest.json").read_text())[k]
+                   for k in ("n_estimators", "max_depth", "n_nodes", "backend", "features")},
         "micropython": subprocess.run([str(MICROPYTHON), "-c", "import sys; print(sys.version)"],
                                       capture_output=True, text=True).stdout.strip(),
         "pipeline": {
@@ -161,6 +201,8 @@ def run(session: str, profile: str, build: Path, trees: int, depth: int, seed: i
             "filter_us_per_frame": mp["filter_us_per_frame"],
             "frame_total_us": frame_us,
             "intent_alloc_b_per_frame": mp["intent_alloc_b_per_frame"],
+            "donning_map_us_per_payload": mp["donning_map_us_per_payload"],
+            "features": int(mp["features"]),
             "repeat": repeat,
         },
         "control": {k: mp.get(k) for k in KEYS if k.startswith(("button_", "emg_"))},
@@ -200,16 +242,22 @@ def table(r: dict) -> str:
     rows = [
         (f"pipeline (MicroPython, -X heapsize={r['heap_size']}, {p['frames']} frames, "
          f"best of {p['repeat']})", "", ""),
-        ("  front end: decode_raw + 2x RawEnvelope.push", f"{p['frontend_us_per_payload']:.1f}",
+        (f"  model: {r['forest']['n_estimators']} trees, depth {r['forest']['max_depth']}, "
+         f"{r['forest']['n_nodes']} nodes ({r['forest']['backend']}); features "
+         f"{r['forest']['features'].get('kind', 'envelope')} x{p['features']}, window "
+         f"{r['forest']['features'].get('window')}", "", ""),
+        ("  front end: decode_raw + 2x features.push", f"{p['frontend_us_per_payload']:.1f}",
          "us/notification"),
+        ("  donning map: decode_raw + 2x ChannelMap.apply",
+         f"{p['donning_map_us_per_payload']:.1f}", "us/notification"),
         ("  Intent.step (classifier + median + thresholds)", f"{p['intent_us_per_frame']:.1f}",
          "us/frame"),
         ("    of which classifier (Classifier.p_open)", f"{p['classify_us_per_frame']:.1f}",
          "us/frame"),
         ("    of which median filter + thresholds", f"{p['filter_us_per_frame']:.1f}",
          "us/frame"),
-        ("  per frame total (Intent.step + 2 notifications)", f"{p['frame_total_us']:.1f}",
-         "us/frame"),
+        ("  per frame total (Intent.step + 2 notifications + their map)",
+         f"{p['frame_total_us']:.1f}", "us/frame"),
         ("  Intent.step allocation", f"{p['intent_alloc_b_per_frame']:.0f}", "B/frame"),
         (f"control step App.step(now), FakeBoard ({_num(c['button_steps'], '.0f')} / "
          f"{_num(c['emg_steps'], '.0f')} steps after 1 s warm-up)", "", ""),
@@ -251,13 +299,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--session", default="12345-1", help="myo-readings session folder")
     ap.add_argument("--profile", default="esp32s3", choices=sorted(profiles.PROFILES))
     ap.add_argument("--build", type=Path, default=Path("build/bench"))
-    ap.add_argument("--trees", type=int, default=10)
-    ap.add_argument("--depth", type=int, default=8)
+    ap.add_argument("--forest", choices=["limits", "cv"], default="limits",
+                    help="limits: the costliest model training may ship for the profile "
+                         "(default); cv: the one training chooses for the session")
+    ap.add_argument("--trees", type=int, help="with --forest cv: pin the trees")
+    ap.add_argument("--depth", type=int, help="with --forest cv: cap the depth")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeat", type=int, default=3, help="passes over the test frames")
     args = ap.parse_args(argv)
     r = run(args.session, args.profile, args.build, args.trees, args.depth, args.seed,
-            args.repeat)
+            args.repeat, args.forest)
     print(table(r))
     (args.build / "bench.json").write_text(json.dumps(r, indent=1))
     print(f"wrote {args.build / 'bench.json'}")

@@ -101,7 +101,7 @@ def sample_range(session: Session, cut: Cut) -> tuple[int, int]:
     return lo, hi
 
 
-def _take(session: Session, idx: np.ndarray) -> Session:
+def take(session: Session, idx: np.ndarray) -> Session:
     rec = session.rec
     r = replace(rec, emg=rec.emg[idx], labels=rec.labels[idx], intent=rec.intent[idx],
                 t_s=rec.t_s[idx])
@@ -112,7 +112,7 @@ def _take(session: Session, idx: np.ndarray) -> Session:
 def keep(session: Session, cut: Cut) -> Session:
     """The part of the session the cut names (times kept, not rebased)."""
     a, b = sample_range(session, cut)
-    s = _take(session, np.arange(a, b))
+    s = take(session, np.arange(a, b))
     return replace(s, meta={**s.meta, "name": f"{session.name}[{cut}]"})
 
 
@@ -121,7 +121,7 @@ def drop(session: Session, cut: Cut) -> Session:
     a, b = sample_range(session, cut)
     if a == 0 and b == len(session):
         raise Refused(f"{session.name}: dropping {cut} leaves nothing")
-    before, after = _take(session, np.arange(0, a)), _take(session, np.arange(b, len(session)))
+    before, after = take(session, np.arange(0, a)), take(session, np.arange(b, len(session)))
     parts = [p for p in (before, after) if len(p)]
     if len(parts) == 1:
         s = parts[0]

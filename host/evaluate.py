@@ -11,6 +11,7 @@ out of every score.
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import json
 import sys
@@ -180,32 +181,46 @@ def filtered(p_open: np.ndarray, window: int = WINDOW) -> tuple[np.ndarray, np.n
     return p2, full
 
 
+@functools.lru_cache(maxsize=4096)
+def _decisions(l_open: int, l_close: int) -> np.ndarray | None:
+    """What the firmware's ``Thresholds.decide`` makes of every twice-filtered value
+    0..2Q: CLOSE or OPEN whatever the previous command (it sets the command), or -1 where
+    it answers with the previous command (it holds it); None if some value's answer
+    depended on the previous command any other way."""
+    decide = intent.Thresholds(l_open, l_close).decide
+    out = np.empty(2 * intent.Q + 1, dtype=np.int8)
+    for v in range(2 * intent.Q + 1):
+        a, b = decide(v, intent.CLOSE), decide(v, intent.OPEN)
+        if a == b:
+            out[v] = a
+        elif (a, b) == (intent.CLOSE, intent.OPEN):
+            out[v] = -1
+        else:
+            return None
+    out.flags.writeable = False
+    return out
+
+
 def commands_for(p_open2: np.ndarray, full: np.ndarray, l_open: int, l_close: int) -> np.ndarray:
     """Commands from a filtered stream under one threshold pair, with the firmware's
     ``Thresholds.decide`` and Intent's rule (hold CLOSE until the window is full). Equal to
     :func:`run_intent` with those thresholds (checked in ``tests/test_thresholds.py``);
     used by the threshold grid, which filters once and thresholds many times.
 
-    ``decide(p2, previous)`` is asked once per distinct p2 and previous command; a value
-    it answers CLOSE (or OPEN) whatever the previous command sets the command, one it
-    answers with the previous command holds it, so the stream is a forward fill of the
-    set frames (a value whose answer depended on the previous command any other way would
-    need the frame-by-frame loop, which is then used)."""
+    ``decide(p2, previous)`` is asked once per possible p2 and previous command (and the
+    answers kept per pair): a value it answers CLOSE (or OPEN) whatever the previous
+    command sets the command, one it answers with the previous command holds it, so the
+    stream is a forward fill of the set frames (if some value's answer depended on the
+    previous command any other way, the frame-by-frame loop is used)."""
     p2 = np.asarray(p_open2, dtype=np.int64)
     ok = np.asarray(full, dtype=bool)
     out = np.full(p2.size, intent.CLOSE, dtype=np.int8)
     if p2.size == 0:
         return out
-    decide = intent.Thresholds(l_open, l_close).decide
-    values, inv = np.unique(p2, return_inverse=True)
-    sets = np.full(values.size, -1, dtype=np.int8)  # -1: holds the previous command
-    for k, v in enumerate(values.tolist()):
-        a, b = decide(v, intent.CLOSE), decide(v, intent.OPEN)
-        if a == b:
-            sets[k] = a
-        elif (a, b) != (intent.CLOSE, intent.OPEN):
-            return _commands_loop(p2, ok, decide)
-    s = np.where(ok, sets[inv.reshape(-1)], -1)
+    table = _decisions(int(l_open), int(l_close))
+    if table is None or p2.min() < 0 or p2.max() > 2 * intent.Q:
+        return _commands_loop(p2, ok, intent.Thresholds(l_open, l_close).decide)
+    s = np.where(ok, table[p2], -1)
     idx = np.where(s >= 0, np.arange(s.size), -1)
     np.maximum.accumulate(idx, out=idx)
     have = idx >= 0

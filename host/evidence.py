@@ -374,7 +374,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"unknown pipeline(s) {bad}")
     opts = training.Options(raw_kinds=(args.features,), raw_windows=args.windows,
                             raw_steps=args.steps, gains=args.gains,
-                            rotate=not args.no_rotate, margin=args.margin, augment=args.augment, median_windows_s=args.median_windows,
+                            rotate=not args.no_rotate, margin=args.margin, augment=args.augment,
+                            median_windows_s=args.median_windows,
                             donnings=args.donnings,
                             seed=args.seed).validate()
     t0 = time.perf_counter()

@@ -237,9 +237,27 @@ def grid_markdown(points: Sequence[dict[str, Any]]) -> str:
     return "\n".join(out) + "\n"
 
 
+def search_markdown(rows: Sequence[dict[str, Any]]) -> str:
+    """Every setting cross-validation tried (features, forest, median filter), with the
+    figures of its best threshold pair."""
+    out = ["| stage | features | window | step | trees | leaves | median (s) | L_O | L_C "
+           "| correct/events | worst neighbour | sustained spurious | spurious | mean "
+           "latency (ms) |", "|" + "---|" * 14]
+    for r in rows:
+        lat = r["mean_latency_s"]
+        out.append(
+            f"| {r['stage']} | {r['kind']} | {r['window']} | {r['step']} | {r['trees']} | "
+            f"{r['leaves']} | {r['median_window_s']:.2f} | {r['l_open']:.2f} | "
+            f"{r['l_close']:.2f} | {r['correct']}/{r['events']} | {r['robust_correct']} | "
+            f"{r['sustained_spurious']} | {r['spurious']} | "
+            f"{'n/a' if lat is None else f'{1000 * lat:.0f}'} |")
+    return "\n".join(out) + "\n"
+
+
 def training_markdown(rep: dict[str, Any]) -> str:
     th = rep["thresholds"]
     f = rep["forest"]
+    sp = rep.get("features") or {}
     lines = [
         f"# Training report: {rep['model_id']}",
         "",
@@ -251,7 +269,17 @@ def training_markdown(rep: dict[str, Any]) -> str:
         f"(profile {rep['profile']} limits {rep['limits']}), seed {rep['seed']}",
         f"- cross-validation: {rep['cv']['cycles']} open/close cycles in {rep['cv']['folds']} "
         "folds",
+        f"- features: {sp.get('kind', 'envelope')} ({sp.get('n_features', 8)} per frame), "
+        f"window {sp.get('window', sp.get('envelope_window'))} samples, step "
+        f"{sp.get('step', 4)}" + (f", deadband {sp['deadband']}" if "deadband" in sp else ""),
+        "- donning calibration: "
+        + ("reference figures in the package (the device maps a new donning to them)"
+           if rep.get("donning_reference") else "none"),
         "",
+    ]
+    if th.get("warning"):
+        lines += [f"**Warning:** {th['warning']}", ""]
+    lines += [
         "## Thresholds",
         "",
         f"- **L_O = {th['l_open']:.3f}** ({th['l_open_source']}), "
@@ -269,6 +297,11 @@ def training_markdown(rep: dict[str, Any]) -> str:
         "",
         grid_markdown(th["grid"]),
     ]
+    if rep.get("search"):
+        lines += ["## Settings cross-validated", "",
+                  "Features with a base forest, then forest sizes, then the median filter "
+                  "(host/training.py); the chosen one is the best of the last stage.", "",
+                  search_markdown(rep["search"])]
     if rep.get("cv_metrics"):
         lines += ["## Cross-validated trace at the chosen thresholds", "",
                   metrics_markdown(rep["cv_metrics"]), "![cv](cv.png)", "", "![grid](grid.png)"]

@@ -9,21 +9,25 @@ from codegen.export import export_forest
 from hil import bench
 from hil.rig import MICROPYTHON
 from host import train
+from host.firmware import use_firmware
 from host.flash import build_image
+
+use_firmware()
+from core import features  # noqa: E402
 
 PAYLOADS = 240  # 480 raw samples -> 111 feature frames
 
 
 def _tiny_package(out):
+    """Two shallow trees on the time-domain features (window 40): the front end the
+    bench times is the package's own extractor."""
     rng = np.random.default_rng(7)
-    X = rng.integers(0, 5121, size=(200, 8))
+    X = rng.integers(0, 5121, size=(200, 32))
     y = (X[:, 0] + X[:, 3] > 5120).astype(int)
     data = train.Frames(X=X, y=y, t_s=np.arange(200) / 50.0, emg_mode=0x03)
     model = train.train_forest(data, n_estimators=2, max_depth=3, seed=0)
     return export_forest(model, out, model_id="bench-tiny", extra_manifest={
-        "features": {"emg_mode": 0x03, "rate_hz": 50, "channels": list(range(8)),
-                     "envelope_window": 40},
-    })
+        "features": features.spec(features.TD, 40, 2, 4)})
 
 
 def test_bench_pipeline_reports_every_figure(tmp_path) -> None:
@@ -48,6 +52,7 @@ def test_bench_pipeline_reports_every_figure(tmp_path) -> None:
     assert got["frames"] == (2 * PAYLOADS - 40) // 4 + 1
     assert got["button_steps"] == 100 and got["emg_steps"] == 100
     assert 0 <= got["opens"] <= got["frames"]
+    assert got["features"] == 32
 
 
 def test_parse_ignores_other_lines() -> None:

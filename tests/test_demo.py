@@ -1,19 +1,78 @@
-"""The main job end to end, as `make demo` runs it, into a scratch build folder."""
+"""`make replay` end to end into a scratch build folder: a training and a test recording
+(shipped session names or paths, either EMG mode), streamed into the firmware at their
+native rate, frame for frame equal to the offline evaluation."""
 
 import json
 
+import numpy as np
+
 from hil import demo
+from host import datasets as ds
+from host import evaluate as ev
+from host import session as se
 
 
 def test_demo_scores_the_commands_the_firmware_issued(tmp_path, capsys):
     assert demo.main(["--session", "78945-1", "--build", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     report = json.loads((tmp_path / "report.json").read_text())
-    assert "accuracy" in out and "correct events" in out
+    assert "accuracy" in out and "correct events" in out and "every frame" in out
     assert report["test_frames"] > 2500  # ~60 s at 50 Hz really went through the device
     assert report["events"] > 0
     assert 0.0 <= report["accuracy"] <= 1.0
     assert report["offline_agreement"] == 1.0  # firmware == host on the same stream
+    assert all(report["frame_for_frame"].values())
+    assert report["summary"] == report["offline_summary"]  # the same metrics either way
     assert report["speed_x"] > 0
-    assert (tmp_path / "flash" / "package" / "model.mpy").exists()
+    pkg = tmp_path / "flash" / "package"
+    assert (pkg / "model.mpy").exists() or (pkg / "forest.bin").exists()
     assert not list((tmp_path / "flash").rglob("core/*.py"))  # the device gets .mpy only
+
+
+def test_cross_session_replay_with_the_donning_calibrated_on_the_device_config(tmp_path,
+                                                                             capsys):
+    """Train on one shipped session, test on another donning of the same participant,
+    calibrated from its first cycles (host.evidence's split), rotated by 2 electrodes:
+    the map the host computes goes into config.json and the device applies it."""
+    cal, test = demo.donning_from_start("21547-2")
+    rot_cal = tmp_path / "cal.session.csv"
+    rot_test = tmp_path / "test.session.csv"
+    for s, p in ((cal, rot_cal), (test, rot_test)):
+        r = s.rec
+        rotated = se.from_recording(ds.Recording(
+            emg=np.roll(r.emg, 2, axis=1), labels=r.labels, intent=r.intent, t_s=r.t_s,
+            rate_hz=r.rate_hz, emg_mode=r.emg_mode, source=r.source), {"subject": "21547",
+                                                                       "name": p.stem})
+        se.write_session(p, rotated)
+    assert demo.main(["--train", "21547-1", "--test", str(rot_test), "--calibration",
+                      str(rot_cal), "--build", str(tmp_path / "b")]) == 0
+    out = capsys.readouterr().out
+    rep = json.loads((tmp_path / "b" / "report.json").read_text())
+    assert all(rep["frame_for_frame"].values()), rep["frame_for_frame"]
+    assert any(d.startswith("shift 2 ") for d in rep["donning"]), rep["donning"]
+    assert "donning calibration on the device: shift 2" in out
+    assert rep["correct_events"] >= rep["events"] // 2  # the rotation undone, not scrambled
+
+
+def test_mode_0x01_recordings_replay_at_their_rate(tmp_path, capsys):
+    """Envelope-mode (0x01, 50 Hz) recordings in the ROAM-EMG CSV format: trained and
+    streamed as such, the firmware computes the mode-0x01 features."""
+    paths = []
+    for name in ("12345-1", "12345-2"):
+        s = se.load_any(demo.DATA / name)
+        X, idx = ev.recording_frames(s.rec)  # the 200 ms envelope as the armband's values
+        gt = s.rec.intent[idx]
+        t = s.rec.t_s[idx]
+        p = tmp_path / f"{name}.csv"
+        rows = [",gt,time_elapsed,current_time,current_task," + ",".join(ds.ROAM_EMG_COLUMNS)]
+        rows += [f"{k},{int(g)},{tt:.4f},0,t," + ",".join(str(int(v)) for v in x)
+                 for k, (g, tt, x) in enumerate(zip(gt, t, X, strict=True))]
+        p.write_text("\n".join(rows) + "\n")
+        paths.append(p)
+    assert demo.main(["--train", str(paths[0]), "--test", str(paths[1]), "--build",
+                      str(tmp_path / "b")]) == 0
+    rep = json.loads((tmp_path / "b" / "report.json").read_text())
+    assert rep["emg_mode"] == 0x01 and 49.0 < rep["rate_hz"] < 51.0
+    assert rep["features"]["kind"] == "frame_td"
+    assert all(rep["frame_for_frame"].values()), rep["frame_for_frame"]
+    assert rep["test_frames"] > 8000 and rep["events"] > 10

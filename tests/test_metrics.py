@@ -15,9 +15,9 @@ from host.metrics import (
     duration_s,
     events,
     intent_to_label,
+    pooled,
     spurious_changes,
     spurious_changes_per_minute,
-    pooled,
     summary,
     sustained_spurious,
 )

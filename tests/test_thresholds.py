@@ -56,6 +56,45 @@ def test_each_cycle_holds_both_events_and_covers_the_stream() -> None:
         assert int(np.sum(np.diff(seg.astype(int)) != 0)) == 2
 
 
+def test_folds_hold_every_class() -> None:
+    """A session as myo-readings gives it: a long rest, then rest/open cycles, then
+    rest/fist cycles. Every fold trains on rest, open and close and holds out open and
+    close cycles (the first fold used to hold out the whole rest file and the last the
+    whole fist file, so one fold trained without any fist)."""
+    from host import datasets as ds
+    ins = np.concatenate([np.full(300, ds.RELAX)]
+                         + [np.r_[np.full(50, ds.RELAX), np.full(50, ds.OPEN)]] * 4
+                         + [np.r_[np.full(50, ds.RELAX), np.full(50, ds.CLOSE)]] * 4
+                         + [np.full(50, ds.RELAX)]).astype(np.int8)
+    labels = np.where(ins == ds.OPEN, OP, C).astype(np.int8)
+    cyc = th.cycles(labels, ins)
+    assert [c.kind for c in cyc] == ["open"] * 4 + ["close"] * 4
+    assert cyc[0].start == 0 and cyc[-1].stop == ins.size
+    k, fold_of = th.assign_folds(cyc, 6)
+    assert k == 4
+    for f in range(k):
+        held = [c for c, g in zip(cyc, fold_of, strict=True) if g == f]
+        train = np.ones(ins.size, dtype=bool)
+        for c in held:
+            train[c.start:c.stop] = False
+        assert {c.kind for c in held} == {"open", "close"}
+        assert set(np.unique(ins[train]).tolist()) == {ds.RELAX, ds.OPEN, ds.CLOSE}
+    assert len(th.cycles(labels)) == 4  # without instruction codes: open cycles only
+
+
+def test_first_trees_are_the_smaller_forest() -> None:
+    rng = np.random.default_rng(0)
+    X = rng.integers(0, 100, (400, 4))
+    y = (X[:, 0] + rng.integers(-20, 20, 400) > 50).astype(int)
+    big = th.fit_forest(X, y, th.Limits(12, 6, 10_000), seed=3)
+    small = th.fit_forest(X, y, th.Limits(5, 6, 10_000), seed=3)
+    np.testing.assert_array_equal(th.first_trees(big, 5).predict_proba(X),
+                                  small.predict_proba(X))
+    per_tree = th.tree_probabilities(big, X)
+    np.testing.assert_allclose(th.prefix_proba(per_tree, 5), small.predict_proba(X),
+                               atol=1e-12)
+
+
 def test_unlabelled_frames_do_not_split_cycles() -> None:
     lab = _labels("c o u o c u c o c")
     assert len(th.cycle_bounds(lab)) == 2
@@ -113,10 +152,26 @@ def test_choice_no_spurious_first_then_correct_then_latency() -> None:
     assert acc.point.l_open == 600
 
 
-def test_choice_falls_back_to_the_fewest_spurious_changes() -> None:
-    c = th.choose([_pt(500, 500, 4, 3, 0.2), _pt(600, 500, 1, 1, 0.3), _pt(700, 600, 2, 1, 0.4)])
+def test_choice_falls_back_to_the_fewest_spurious_changes_and_warns() -> None:
+    c = th.choose([_pt(500, 500, 4, 3, 0.2), _pt(600, 500, 1, 1, 0.3), _pt(700, 600, 2, 1, 0.4)],
+                  margin=0)
     assert (c.point.l_open, c.point.l_close) == (700, 600)
-    assert c.feasible == 0 and "no pair avoided" in c.reason
+    assert c.feasible == 0 and "no pair avoided" in c.reason and "fallback" in c.reason
+    assert c.warning is not None and "may flicker" in c.warning
+    assert th.choose([_pt(600, 500, 3, 0, 0.3)]).warning is None
+
+
+def test_choice_keeps_off_the_edge_of_the_good_region() -> None:
+    """With a neighbourhood margin, a pair whose neighbour flickers loses to one whose
+    neighbours do not, at equal correct events; with margin 0 latency decides."""
+    pts = [_pt(lo, lc, 4, 1 if (lo, lc) == (500, 500) else 0, 0.2 if lo == 550 else 0.3)
+           for lo in (500, 550, 600, 650) for lc in (500, 550, 600)]
+    edge = th.choose(pts, margin=0)
+    assert edge.point.l_open == 550  # the fastest, next to the flickering pair
+    inner = th.choose(pts, margin=1)
+    assert inner.robust_sustained == 0
+    assert (inner.point.l_open, inner.point.l_close) not in {(550, 500), (550, 550),
+                                                             (500, 550)}
 
 
 def test_overrides_pin_the_grid() -> None:

@@ -97,16 +97,14 @@ class Stats:
 
     def means(self):
         """[rest, open, close], each 8 ints: mean |x| in 1/16 (empty phase: None)."""
-        out = []
-        for p in range(3):
-            n = self.counts[p]
-            if n == 0:
-                out.append(None)
-                continue
-            base = p * CHANNELS
-            out.append([(self.sums[base + c] * MEAN_SCALE + n // 2) // n
-                        for c in range(CHANNELS)])
-        return out
+        return [self._mean(p) for p in range(3)]
+
+    def _mean(self, p):
+        n = self.counts[p]
+        if n == 0:
+            return None
+        base = p * CHANNELS
+        return [(self.sums[base + c] * MEAN_SCALE + n // 2) // n for c in range(CHANNELS)]
 
 
 def _active(m, phase):

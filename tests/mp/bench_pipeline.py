@@ -4,8 +4,9 @@
 
 PAYLOADS (or $BENCH_PAYLOADS) is a file of Myo mode 0x03 notifications, 16 bytes each
 (two 200 Hz samples of 8 int8), in arrival order. ROOT (or $BENCH_ROOT) is a flash folder
-whose package/ holds manifest.json and model.mpy, loaded with core.modelpkg as the device
-does. Knobs: $BENCH_REPEAT passes over the file for the pipeline figures (best pass
+whose package/ holds manifest.json and what it lists (model.mpy or forest.bin), loaded
+with core.modelpkg as the device does (the package's feature spec builds the extractor).
+Knobs: $BENCH_REPEAT passes over the file for the pipeline figures (best pass
 reported, default 3), $BENCH_LIMIT payloads per pass (default all), $BENCH_STEPS counted
 control steps per App run (button default 3000; EMG default one per payload left, as at
 100 notifications/s and 100 Hz), $BENCH_WARMUP uncounted steps first (default 100).
@@ -24,9 +25,8 @@ from array import array
 
 from fakeboard import FakeBoard
 
-from core import config, intent, modelpkg, myo
+from core import config, donning, features, intent, modelpkg, myo
 from core.app import GC_EVERY, MODE_BUTTON, MODE_EMG, App
-from core.features import RawEnvelope
 from core.ringbuf import SLOT
 from core.ticks import add
 
@@ -102,24 +102,29 @@ def make_intent(root):
 
 
 def bench_pipeline(src, root, repeat):
-    """Front end per notification, and Intent.step (plus its two halves) per frame."""
+    """Front end per notification (decode, the package's feature extractor on both
+    samples), the donning map per notification, and Intent.step (plus its two halves)
+    per frame."""
     it, manifest = make_intent(root)
     clf = it.classifier
+    spec = manifest["features"]
+    nf = manifest["extractor"].n_features
+    cmap = donning.ChannelMap(1, [200, 240, 256, 300, 512, 128, 280, 1000])  # not identity
     s1 = array("l", [0] * myo.CHANNELS)
     s2 = array("l", [0] * myo.CHANNELS)
-    frames = [array("l", [0] * myo.CHANNELS) for _ in range(CHUNK)]  # 2 per payload at most
+    frames = [array("l", [0] * nf) for _ in range(CHUNK)]  # 2 per payload at most
     ps = array("H", [0] * CHUNK)
     slots = src.slots
     best = None
     alloc = 0
     alloc_frames = 0
     for rep in range(repeat):
-        fe = RawEnvelope(manifest["features"].get("envelope_window", 40))
-        fx = RawEnvelope(fe.window)
+        fe = features.from_spec(spec, myo.EMG_RAW)
+        fx = features.from_spec(spec, myo.EMG_RAW)
         it.reset()
         filt = intent.Intent(clf, it.filter.size, it.thresholds.l_open, it.thresholds.l_close)
         probe = intent.Intent(clf, it.filter.size, it.thresholds.l_open, it.thresholds.l_close)
-        t_fe = t_it = t_clf = t_filt = 0
+        t_fe = t_it = t_clf = t_filt = t_map = 0
         n_pay = n_frames = opens = 0
         src.rewind()
         while True:
@@ -133,7 +138,7 @@ def bench_pipeline(src, root, repeat):
                 for s in (s1, s2):
                     if fx.push(s):
                         f = frames[m]
-                        for c in range(myo.CHANNELS):
+                        for c in range(nf):
                             f[c] = fx.frame[c]
                         m += 1
             gc.collect()
@@ -144,6 +149,13 @@ def bench_pipeline(src, root, repeat):
                     fe.push(s1)
                     fe.push(s2)
             t_fe += ticks_diff(ticks_us(), t0)
+            t0 = ticks_us()
+            for i in range(n):
+                slot = slots[i]
+                if not myo.decode_raw(slot, myo.RAW_LEN, s1, s2):
+                    cmap.apply(s1)
+                    cmap.apply(s2)
+            t_map += ticks_diff(ticks_us(), t0)
             n_pay += n
             if not m:
                 continue
@@ -171,10 +183,11 @@ def bench_pipeline(src, root, repeat):
             n_frames += m
         if not n_frames:
             raise SystemExit("no feature frames in the payload file")
-        for c in range(myo.CHANNELS):
+        for c in range(nf):
             if fe.frame[c] != fx.frame[c]:
                 raise SystemExit("front end and feature pass disagree")
-        got = (t_fe / n_pay, t_it / n_frames, t_clf / n_frames, t_filt / n_frames)
+        got = (t_fe / n_pay, t_it / n_frames, t_clf / n_frames, t_filt / n_frames,
+               t_map / n_pay)
         if best is None:
             best = list(got)
             first = (n_pay, n_frames, opens)
@@ -188,6 +201,8 @@ def bench_pipeline(src, root, repeat):
     emit("intent_us_per_frame", best[1])
     emit("classify_us_per_frame", best[2])
     emit("filter_us_per_frame", best[3])
+    emit("donning_map_us_per_payload", best[4])  # includes a second decode_raw
+    emit("features", nf)
     emit("intent_alloc_b_per_frame", alloc / alloc_frames if alloc_frames else 0.0)
 
 

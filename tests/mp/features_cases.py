@@ -69,7 +69,7 @@ def test_step_refreshes_the_vector_every_step_samples_and_holds_it_between():
     b = RawTD(8, 2, 8)
     rng = LCG(2)
     fresh = []
-    for i in range(64):
+    for _ in range(64):
         s = [rng.next(256) - 128 for _ in range(8)]
         ea, eb = a.push(s), b.push(s)
         assert ea == eb  # frames every 4th sample either way: 50 Hz
