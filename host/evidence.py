@@ -203,7 +203,8 @@ def _job(a: tuple) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
 
 def run(data: Path, profile: str, seed: int, pipelines: tuple[str, ...],
         opts: training.Options, forest: str = "search", rotate_test: int = 0,
-        progress: bool | None = None, n_jobs: int = 2) -> dict[str, Any]:
+        progress: bool | None = None, n_jobs: int = 2,
+        kinds: tuple[str, ...] = ("within", "cross")) -> dict[str, Any]:
     folders = sorted(p for p in data.iterdir() if p.is_dir())
     by_part: dict[str, list[Path]] = defaultdict(list)
     for f in folders:
@@ -212,8 +213,7 @@ def run(data: Path, profile: str, seed: int, pipelines: tuple[str, ...],
     if rotate_test:
         tests = {k: (dn.rotated(c, rotate_test), dn.rotated(t, rotate_test))
                  for k, (c, t) in tests.items()}
-    jobs = [(f, kind, by_part[f.name.split("-")[0]]) for f in folders
-            for kind in ("within", "cross")]
+    jobs = [(f, kind, by_part[f.name.split("-")[0]]) for f in folders for kind in kinds]
     args = [(f, kind, others, tests, pipelines, profile, seed, opts, forest, rotate_test)
             for f, kind, others in jobs]
     rows: list[dict[str, Any]] = []
@@ -347,6 +347,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path("build/evidence"))
     ap.add_argument("--jobs", type=int, default=2, help="training processes (default 2)")
+    ap.add_argument("--kinds", default="within,cross", help="within, cross or both")
     ap.add_argument("--pipelines", default=",".join(PIPELINES),
                     help=f"comma-separated subset of {','.join(PIPELINES)}")
     ab = ap.add_argument_group("ablation (this project's pipeline)")
@@ -354,16 +355,17 @@ def main(argv: list[str] | None = None) -> int:
     ab.add_argument("--windows", type=_ints, default=training.RAW_WINDOWS,
                     help="raw-sample windows cross-validation may choose (comma-separated)")
     ab.add_argument("--steps", type=_ints, default=training.RAW_STEPS)
-    ab.add_argument("--gains", choices=list(dn.GAIN_MODES), default="channel")
+    defaults = training.Options()
+    ab.add_argument("--gains", choices=list(dn.GAIN_MODES), default=defaults.gains)
     ab.add_argument("--no-rotate", action="store_true")
     ab.add_argument("--forest", choices=["search", "fixed"], default="search")
-    ab.add_argument("--margin", type=int, default=th.DEFAULT_MARGIN)
+    ab.add_argument("--margin", type=int, default=defaults.margin)
     ab.add_argument("--median-windows", type=lambda t: tuple(float(v) for v in t.split(",")),
                     default=training.MEDIAN_WINDOWS_S,
                     help="median filter lengths (s) cross-validation may choose")
-    ab.add_argument("--augment", type=int, default=0,
+    ab.add_argument("--augment", type=int, default=defaults.augment,
                     help="simulated re-donnings added to the training frames")
-    ab.add_argument("--donnings", type=int, default=0,
+    ab.add_argument("--donnings", type=int, default=defaults.donnings,
                     help="simulated other donnings every held-out cycle is also scored as")
     ab.add_argument("--rotate-test", type=int, default=0,
                     help="rotate every cross-session test donning by this many electrodes")
@@ -379,8 +381,11 @@ def main(argv: list[str] | None = None) -> int:
                             donnings=args.donnings,
                             seed=args.seed).validate()
     t0 = time.perf_counter()
+    kinds = tuple(k for k in args.kinds.split(",") if k)
+    if not kinds or any(k not in ("within", "cross") for k in kinds):
+        ap.error(f"--kinds: within and/or cross, got {args.kinds!r}")
     res = run(args.data, args.profile, args.seed, pipes, opts, args.forest, args.rotate_test,
-              n_jobs=max(1, args.jobs))
+              n_jobs=max(1, args.jobs), kinds=kinds)
     res["seconds"] = round(time.perf_counter() - t0, 1)
     res["command"] = "python -m host.evidence " + " ".join(argv if argv is not None
                                                            else sys.argv[1:])

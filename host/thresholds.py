@@ -24,19 +24,19 @@ command changes away from the label during sustained intent (>= 850 ms after the
 label change), all spurious changes (the paper's definition, ``host.metrics``), mean
 latency of correct events, accuracy. The choice, lexicographically:
 
-1. no spurious change during sustained intent, at the pair and at every neighbouring pair
-   of the grid (+- one step in L_O and in L_C);
-2. most correct events at the worst of those neighbours, then at the pair itself;
+1. no spurious change during sustained intent (with ``margin`` > 0: at the pair and at
+   every neighbouring pair of the grid, +- ``margin`` steps in L_O and in L_C);
+2. most correct events (with a margin: at the worst of those neighbours first);
 3. fewest spurious changes; 4. lowest mean latency; 5. highest accuracy;
 6. the more conservative pair (higher L_O, then lower L_C: never hold the hand open
    against the user).
 
-The neighbourhood (``margin``) keeps the choice off the edge of the good region: another
-donning shifts the forest's probabilities a little, and a pair that only just worked in
-cross-validation is the first to flicker there. When no pair meets rule 1 even on its
-own, ``Choice.warning`` says so and the fallback is documented in the choice: the pairs
-with the fewest sustained-intent spurious changes (neighbourhood first, then own), then
-rules 2-6.
+A neighbourhood keeps the choice off the edge of the good region (another donning shifts
+the forest's probabilities a little, and a pair that only just worked in cross-validation
+is the first to flicker there); ``host.training`` gets that robustness from scoring the
+held-out cycles as simulated other donnings see them instead, and uses margin 0. When no
+pair meets rule 1, ``Choice.warning`` says so and the fallback is documented in the
+choice: the pairs with the fewest sustained-intent spurious changes, then rules 2-6.
 
 Pairs with L_O + L_C < 1 are left out of the default grid: there both thresholds fire
 together, CLOSE wins, and each is the same rule as a pair with L_O + L_C = 1.
@@ -72,7 +72,7 @@ from core import intent, profiles  # noqa: E402
 GRID_STEP = 50
 GRID = tuple(range(300, 1000, GRID_STEP))  # permille: 0.30, 0.35, ..., 0.95
 DEFAULT_FOLDS = 6
-DEFAULT_MARGIN = 1
+DEFAULT_MARGIN = 0
 MIN_CYCLES = 2
 
 Fit = Callable[[np.ndarray, np.ndarray], Any]  # (X, y) -> a fitted model with predict_proba

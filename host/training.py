@@ -4,21 +4,32 @@ cross-validation over the training sessions' cycles (``host.thresholds``), never
 looking at test data. Plus the donning reference the package carries so the device can
 calibrate a new donning against it (``core.donning``).
 
-Search (coordinate-wise, to stay within a few seconds on the clinic's laptop):
+A new donning is the normal case (the armband comes off between sessions), and the
+training session has only one. So the forest also learns from simulated re-donnings of
+the training frames (``augment`` copies, :func:`redonned`: the 8 electrodes of every
+feature block rotated by a fraction of an electrode, the amplitude features scaled by
+per-electrode gains -- what the device's calibration leaves uncorrected), and the
+threshold grid scores every held-out cycle both as recorded and as ``donnings``
+simulated other donnings see it, so the thresholds chosen are ones that survive them.
 
-1. features: every candidate spec (``Options.specs``) with a base forest
-   (``base_trees`` trees, ``base_leaves`` leaves each), each scored by the threshold
-   grid's best pair (``thresholds.choose``);
+Search (coordinate-wise, to stay within minutes on the clinic's laptop), every setting
+cross-validated as the device will meet it (re-donnings in the fits and among the
+held-out cycles) and scored by its threshold grid's best pair (``thresholds.choose``,
+ordered by ``Choice.key``: no sustained-intent flicker, most correct events, fewest
+spurious changes, lowest latency, accuracy; ties to the cheaper setting):
+
+1. features: every candidate spec (``Options.specs``) with a base forest (``base_trees``
+   trees, ``base_leaves`` leaves each), on a coarse threshold grid;
 2. forest: for the chosen spec, every leaves-per-tree value with the largest tree count
    the node budget allows, fitted once per fold; every smaller tree count of
    ``Options.trees`` is scored from the same fit (the first n trees of a seeded forest
    are the n-tree forest);
-3. the best by ``Choice.key`` (no sustained-intent flicker at the pair and its
-   neighbours, most correct events, fewest spurious changes, lowest latency, accuracy),
-   ties to the cheaper setting (smaller forest, then the earlier candidate).
+3. filter: the chosen spec and forest through every median filter length of
+   ``median_windows_s``, on the full threshold grid.
 
-The final forest is fitted on every labelled frame with the chosen setting; the
-thresholds are the chosen setting's cross-validated pair (or the clinician's overrides).
+The final forest is fitted (with the re-donnings) on every labelled frame with the
+chosen setting; the thresholds and the median filter are the last stage's choice (or the
+clinician's overrides).
 """
 
 from __future__ import annotations
@@ -58,7 +69,11 @@ class Options:
     steps: the raw-sample (0x03) or frame (0x01) windows and the refresh steps; deadband:
     the ZC/SSC deadband of ``td`` (raw units); trees, leaves: forest sizes; base_trees,
     base_leaves: the forest the feature search uses; folds, margin: as in
-    ``host.thresholds``; gains, rotate: what the device's donning calibration corrects."""
+    ``host.thresholds``; median_windows_s: median filter lengths; gains, rotate: what the
+    device's donning calibration corrects (gains "none" by default: per-channel or global
+    gains from one short calibration cost events on the shipped recordings, see
+    ``host.evidence``'s ablation); augment, donnings: simulated re-donnings (module
+    docstring)."""
 
     raw_kinds: tuple[str, ...] = (features.TD,)
     frame_kinds: tuple[str, ...] = (features.FRAME_TD,)
@@ -74,10 +89,10 @@ class Options:
     margin: int = th.DEFAULT_MARGIN
     seed: int = 0
     median_windows_s: tuple[float, ...] = MEDIAN_WINDOWS_S
-    gains: str = "channel"
+    gains: str = "none"
     rotate: bool = True
-    augment: int = 0
-    donnings: int = 0
+    augment: int = 4
+    donnings: int = 4
 
     def validate(self) -> Options:
         for name in ("raw_kinds", "frame_kinds"):
@@ -110,6 +125,9 @@ class Options:
                 for w in self.median_windows_s):
             raise Refused(f"median_windows_s must be seconds in (0, 10], got "
                           f"{self.median_windows_s!r}")
+        if self.augment < 0 or self.donnings < 0:
+            raise Refused(f"augment and donnings must be >= 0, got {self.augment}, "
+                          f"{self.donnings}")
         if self.gains not in dn.GAIN_MODES:
             raise Refused(f"gains must be one of {dn.GAIN_MODES}, got {self.gains!r}")
         return self
@@ -178,17 +196,20 @@ def _fit(X: np.ndarray, y: np.ndarray, spec: dict[str, Any], limits: th.Limits, 
 
 
 def _score(streams: list[ev.SessionFrames], limits: th.Limits, leaves: int, opts: Options,
-           l_open: int | None, l_close: int | None, keep_trees: bool
-           ) -> th.CrossValidation:
+           keep_trees: bool, robust: bool = True) -> th.CrossValidation:
+    """Cross-validation of one setting, as the device will meet it: with the simulated
+    re-donnings in the fits and among the held-out cycles (``robust=False``: plain)."""
     spec = streams[0].spec
+    plain = Options(**{**opts.__dict__, "augment": 0})
 
     def fit(X: np.ndarray, y: np.ndarray) -> Any:
-        return _fit(X, y, spec, limits, leaves, opts)
+        return _fit(X, y, spec, limits, leaves, opts if robust else plain)
 
     def perturb(X: np.ndarray, k: int) -> np.ndarray:
         return redonned(X, spec, 1, opts.seed + 7919 * k)[len(X):]
     return th.cross_validate(streams, limits, opts.seed, opts.folds, False, fit,
-                             keep_trees=keep_trees, perturb=perturb, donnings=opts.donnings)
+                             keep_trees=keep_trees, perturb=perturb,
+                             donnings=opts.donnings if robust else 0)
 
 
 def _choose(cv: th.CrossValidation, opts: Options, l_open: int | None,
@@ -226,7 +247,7 @@ def train(sessions: Sequence[Session], limits: th.Limits, options: Options | Non
     for k, sp in enumerate(specs):
         streams = [ev.session_frames(s, scheme, sp) for s in sessions]
         th.check_trainable(streams)
-        cv = _score(streams, base, base_leaves, opts, l_open, l_close, False)
+        cv = _score(streams, base, base_leaves, opts, False, True)
         points, choice = _choose(cv, opts, l_open, l_close, COARSE_GRID)
         tried.append(Setting(sp, base.trees, base_leaves, "features", choice, points, cv, k,
                              streams))
@@ -241,7 +262,7 @@ def train(sessions: Sequence[Session], limits: th.Limits, options: Options | Non
             continue
         lim = _limits_for(limits, max(fits), leaves)
         assert lim is not None
-        cv = _score(streams, lim, leaves, opts, l_open, l_close, True)
+        cv = _score(streams, lim, leaves, opts, True, True)
         for n in sorted(fits):
             cvn = cv.with_trees(n)
             points, choice = _choose(cvn, opts, l_open, l_close, COARSE_GRID)

@@ -200,3 +200,4 @@ def test_host_commanded_tendon_and_rearm_only_after_host_releases():
     app.host_fraction = 0.25
     app.run(until=app.steps + 150)
     assert abs(b.x - 5.0) < 0.3, b.x
+

@@ -1,9 +1,16 @@
 """core.donning: the channel map, the estimate of a rotation and of gains from the
-calibration's means, the device's own cue procedure. Runs under CPython and MicroPython."""
-from fakeboard import raises
+calibration's means, the device's own cue procedure, and the app running it at boot on a
+fake board. Runs under CPython and MicroPython."""
+import os
+
+from fakeboard import FakeBoard, cfg, fresh, raises
 
 from core import donning
+from core.app import App
 from core.donning import GAIN_ONE, ChannelMap, Procedure
+
+_cfg = cfg
+_fresh = fresh
 
 
 def test_map_shifts_channels_and_scales_with_rounding_half_away_from_zero():
@@ -95,3 +102,76 @@ def test_at_boot_uses_the_stored_map_of_this_model_only():
     m, run, _ = donning.at_boot(cfg, {"model_id": "m2", "donning_reference": ref,
                                       "donning": {"gains": "global", "rotate": True}})
     assert run is not None and run.gain_mode == "global"
+
+
+def _constant_forest_package(root, reference):
+    """A one-leaf compact forest on the time-domain features (p_open 0 always), with a
+    donning reference: enough to boot EMG control and calibrate against."""
+    import hashlib
+    import json
+    import struct
+
+    from core import features, forest
+
+    blob = (struct.pack(forest.HEADER, forest.MAGIC, forest.VERSION, 32, 1, 1,
+                        forest.SCALE_SHIFT, forest.FEAT_SHIFT, 0)
+            + struct.pack("<I", 0) + struct.pack("<I", forest.LEAF << forest.FEAT_SHIFT)
+            + struct.pack("<H", 0))
+    try:
+        os.mkdir(root + "/package")
+    except OSError:
+        pass
+    with open(root + "/package/forest.bin", "wb") as f:
+        f.write(blob)
+    manifest = {"format": 2, "model_id": "tiny", "backend": "compact", "classes": [0, 1],
+                "open_index": 1, "n_features": 32, "features": features.spec("td", 24, 2, 4),
+                "l_open": 600, "l_close": 600, "median_window_s": 0.5,
+                "donning_reference": reference, "donning": {"gains": "channel",
+                                                            "rotate": True},
+                "files": {"forest.bin": {"bytes": len(blob),
+                                         "sha256": hashlib.sha256(blob).digest().hex()}}}
+    with open(root + "/package/manifest.json", "w") as f:
+        json.dump(manifest, f)
+
+
+def test_donning_at_boot_cues_measures_and_maps_before_the_features():
+    from core import config, donning
+
+    open_pat = [40, 30, 6, 4, 3, 8, 10, 20]
+    close_pat = [6, 15, 12, 5, 25, 20, 26, 24]
+    ref = [[32] * 8, [16 * v for v in open_pat], [16 * v for v in close_pat]]
+    b = FakeBoard(_fresh("donning"))
+    _constant_forest_package(b.ROOT, ref)
+    app = App(b, _cfg(mode="emg", donning_at_boot=True))
+    assert app.intent is not None and app.donning is not None
+    assert app.envelope.n_features == 32  # the package's spec built the extractor
+    # the band sits 2 electrodes round: electrode c + 2 reads what the training's c read
+    x = [0] * 8
+    k = 0
+    while app.donning is not None:
+        t = k * 5000
+        ms = t // 1000
+        pat = open_pat if 3000 <= ms < 6000 else (close_pat if 8000 <= ms < 11000 else None)
+        for c in range(8):
+            v = pat[(c - 2) % 8] if pat else 2
+            x[c] = v if k % 2 else -v
+        app._sample(x, t)
+        k += 1
+        assert app.intent.filter._count == 0  # no control while it calibrates
+        if k % 200 == 0:
+            b.tx = bytearray()  # telemetry of every frame; nobody reads it here
+    assert k == 2401
+    assert [ln.split("DONNING ")[1] for ln in b.logged("DONNING")][:4] == [
+        "calibrating: rest, open, rest, close", "rest", "open", "rest"]
+    assert app.cmap.shift == 2
+    assert list(app.cmap.gains) == [256] * 8  # the same amplitudes as the reference
+    saved, _ = config.load(b.ROOT)
+    assert saved["donning_shift"] == 2 and saved["donning_model"] == "tiny"
+    assert saved["donning_at_boot"] is False  # one-shot
+    # the next boot uses the stored map without calibrating again
+    app2 = App(b, saved)
+    assert app2.donning is None and app2.cmap.shift == 2
+    assert isinstance(app2.cmap, donning.ChannelMap)
+    for _ in range(24):
+        app2._sample(x, 0)
+    assert app2.frames == 1  # frames flow through map and features into the model
