@@ -48,7 +48,7 @@ from codegen.mpy import compile_mpy, mpy_cross_version
 from host.firmware import use_firmware
 
 use_firmware()
-from core import config, features  # noqa: E402
+from core import config, featspec, features  # noqa: E402
 
 FORMAT = 2
 OPEN_LABEL, CLOSE_LABEL = 1, 0
@@ -184,7 +184,7 @@ def device_spec(model: RandomForestClassifier, extra: dict[str, Any]) -> dict[st
         raise CodegenError("features.envelope_window (raw samples per envelope) is required "
                            "for EMG mode 0x03")
     try:  # what the device will build from it (core.modelpkg.check_spec)
-        ex = features.from_spec(spec, spec["emg_mode"])
+        ex = featspec.from_spec(spec, spec["emg_mode"])
     except ValueError as e:
         raise CodegenError(f"features: the device would refuse this spec: {e}") from None
     if ex.n_features != n:

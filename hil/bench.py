@@ -32,7 +32,7 @@ from host import thresholds as th
 from host.firmware import use_firmware
 
 use_firmware()
-from core import config, features, myo, profiles  # noqa: E402
+from core import config, featspec, features, myo, profiles  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "tests" / "mp" / "bench_pipeline.py"
@@ -134,7 +134,7 @@ def worst_package(session: str, profile: str, out: Path, seed: int) -> Path:
     first halves with thresholds cross-validated."""
     from host import evidence, training
     tr_s, _ = evidence.within_split(demo.resolve(session))
-    sp = features.spec(features.TD, max(training.RAW_WINDOWS), 2, features.DECIMATION)
+    sp = featspec.spec(featspec.TD, max(training.RAW_WINDOWS), 2, features.DECIMATION)
     lim = th.Limits.for_profile(profile)
     streams = [ev.session_frames(tr_s, spec=sp)]
     tr = th.train(streams, lim, seed=seed, progress=False)

@@ -39,7 +39,7 @@ from host import thresholds as th
 from host.firmware import use_firmware
 
 use_firmware()
-from core import features  # noqa: E402
+from core import featspec  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "myo-readings"
 SOURCE = "12345-1"
@@ -63,7 +63,7 @@ def bench_case(path: Path, profile: str, seed: int) -> dict[str, Any]:
     t["import_s"] = t["read_s"] + t["write_s"]
 
     t1 = time.perf_counter()
-    fr = ev.session_frames(s, spec=features.spec(features.TD))
+    fr = ev.session_frames(s, spec=featspec.spec(featspec.TD))
     t["frames_s"] = time.perf_counter() - t1  # one candidate spec's frames
     limits = th.Limits.for_profile(profile)
     t1 = time.perf_counter()

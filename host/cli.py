@@ -40,7 +40,7 @@ from host.evaluate import Refused
 from host.firmware import use_firmware
 
 use_firmware()
-from core import config, features, intent, profiles  # noqa: E402
+from core import config, featspec, intent, profiles  # noqa: E402
 
 EXIT_OK = 0
 EXIT_INTERNAL = 1
@@ -330,9 +330,9 @@ def _options(args: argparse.Namespace, emg_mode: int) -> Any:
     o = training.Options()
     kw: dict[str, Any] = {"seed": args.seed, "folds": args.folds}
     if args.features == "paper":
-        kw.update(raw_kinds=(features.ENVELOPE,), frame_kinds=(features.FRAME,))
+        kw.update(raw_kinds=(featspec.ENVELOPE,), frame_kinds=(featspec.FRAME,))
     if args.window is not None:
-        kw["raw_windows" if emg_mode == features.EMG_RAW else "frame_windows"] = (args.window,)
+        kw["raw_windows" if emg_mode == featspec.EMG_RAW else "frame_windows"] = (args.window,)
     if args.step is not None:
         kw["raw_steps"] = (args.step,)
     if args.trees is not None:

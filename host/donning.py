@@ -23,7 +23,7 @@ from host.firmware import use_firmware
 from host.session import Session
 
 use_firmware()
-from core import donning  # noqa: E402
+from core import donning, donning_run  # noqa: E402
 
 SKIP_S = donning.SKIP_MS / 1000.0
 PHASE_OF = {ds.RELAX: donning.REST, ds.OPEN: donning.OPEN, ds.CLOSE: donning.CLOSE}
@@ -31,10 +31,10 @@ GAIN_MODES = donning.GAIN_MODES
 
 
 def stats(sessions: Sequence[Session], skip_s: float = SKIP_S) -> Any:
-    """``core.donning.Stats`` over the sessions' stretches of each instruction."""
+    """``core.donning_run.Stats`` over the sessions' stretches of each instruction."""
     if skip_s < 0:
         raise ValueError(f"skip_s must be >= 0, got {skip_s}")
-    st = donning.Stats()
+    st = donning_run.Stats()
     for s in sessions:
         ins = np.asarray(s.instruction)
         t = s.rec.t_s
@@ -66,7 +66,7 @@ def calibrate(reference: list, calibration: Session, gain_mode: str = "channel",
         raise ValueError(f"gain_mode must be one of {GAIN_MODES}, got {gain_mode!r}")
     m = stats([calibration], skip_s).means()
     try:
-        return donning.estimate(reference, m, gain_mode, rotate)
+        return donning_run.estimate(reference, m, gain_mode, rotate)
     except ValueError as e:
         raise Refused(f"donning calibration {calibration.name}: {e}") from None
 

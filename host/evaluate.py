@@ -30,7 +30,7 @@ from host.firmware import use_firmware
 from host.session import Session
 
 use_firmware()
-from core import config, features, intent  # noqa: E402
+from core import config, featspec, features, intent  # noqa: E402
 
 FRAME_HZ = 50
 WINDOW = intent.window_frames(config.DEFAULTS["median_window_s"], FRAME_HZ)  # 25 frames
@@ -47,7 +47,7 @@ class SessionFrames:
 
     ``index[k]`` is the sample that completed frame ``k``; its instruction and device
     state give the frame's label (``UNLABELLED`` where Table I has no entry). ``spec`` is
-    the feature spec (``core.features.spec``) and ``cmap`` the donning calibration the
+    the feature spec (``core.featspec.spec``) and ``cmap`` the donning calibration the
     samples went through first (None: as recorded)."""
 
     X: np.ndarray  # (n, n_features) int64
@@ -70,13 +70,13 @@ class SessionFrames:
 
 def default_spec(emg_mode: int) -> dict[str, Any]:
     """The paper's feature for an EMG mode: the 200 ms envelope (0x03), the values (0x01)."""
-    return features.spec(features.default_kind(emg_mode))
+    return featspec.spec(featspec.default_kind(emg_mode))
 
 
 def extractor(spec: dict[str, Any], emg_mode: int) -> Any:
     """The firmware's extractor for ``spec``; Refused if the device could not run it."""
     try:
-        return features.from_spec(spec, emg_mode)
+        return featspec.from_spec(spec, emg_mode)
     except ValueError as e:
         raise Refused(f"feature spec {spec}: {e}") from None
 

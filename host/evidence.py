@@ -53,6 +53,7 @@ from host import thresholds as th
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "myo-readings"
 PIPELINES = ("project", "paper", "lda")
+KINDS = ("within", "cross", "loso")
 CAL_REST_S = 5.0  # of the rest file
 CAL_CYCLE_S = 10.0  # first rest + gesture of the extension and fist files
 GOALS = {"cross_correct": 0.92, "cross_latency_s": 0.35, "cross_spurious_per_min": 1.0,
@@ -117,14 +118,14 @@ def _scored(cmd: np.ndarray, fr: ev.SessionFrames, start_s: float) -> dict[str, 
                               "n_sustained_spurious")}
 
 
-def project(train: se.Session, profile: str, opts: training.Options, forest: str,
-            rotate_test: int = 0) -> tuple[dict[str, Any], Scorer]:
+def project(train: list[se.Session], profile: str, opts: training.Options,
+            forest: str) -> tuple[dict[str, Any], Scorer]:
     limits = th.Limits.for_profile(profile)
     if forest == "fixed":  # the pre-issue-10 forest: 10 trees, depth 8, 800 nodes
         opts = training.Options(**{**opts.__dict__, "trees": (10,), "leaves": (40,),
                                    "base_trees": 10, "base_leaves": 40})
         limits = th.Limits(10, 8, 800)
-    tr = training.train([train], limits, opts, progress=False)
+    tr = training.train(train, limits, opts, progress=False)
 
     def score(test: se.Session, cal: se.Session | None) -> dict[str, Any]:
         cmap = None
@@ -147,8 +148,8 @@ def project(train: se.Session, profile: str, opts: training.Options, forest: str
     return setting, score
 
 
-def paper(train: se.Session, seed: int) -> tuple[dict[str, Any], Scorer]:
-    tr = peers.paper_pipeline([train], seed=seed)
+def paper(train: list[se.Session], seed: int) -> tuple[dict[str, Any], Scorer]:
+    tr = peers.paper_pipeline(train, seed=seed)
 
     def score(test: se.Session, cal: se.Session | None) -> dict[str, Any]:
         fr = ev.session_frames(test, "auto", tr.spec)
@@ -160,8 +161,8 @@ def paper(train: se.Session, seed: int) -> tuple[dict[str, Any], Scorer]:
             "l_close": tr.l_close, "warning": tr.choice.warning}, score
 
 
-def lda(train: se.Session) -> tuple[dict[str, Any], Scorer]:
-    peer = peers.LdaPeer().fit([train])
+def lda(train: list[se.Session]) -> tuple[dict[str, Any], Scorer]:
+    peer = peers.LdaPeer().fit(train)
 
     def score(test: se.Session, cal: se.Session | None) -> dict[str, Any]:
         cmd, fr = peer.commands(test)
@@ -176,35 +177,41 @@ def lda(train: se.Session) -> tuple[dict[str, Any], Scorer]:
 def _job(a: tuple) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """One training part (a session's first half, or a whole session) for every
     pipeline, scored on its test streams."""
-    f, kind, others, tests, pipelines, profile, seed, opts, forest, rotate_test = a
+    f, kind, others, tests, pipelines, profile, seed, opts, forest = a
     part = f.name.split("-")[0]
+    targets: list[tuple[str, se.Session, se.Session | None]]
     if kind == "within":
-        tr_s, te_s = within_split(f)
-        targets: list[tuple[str, se.Session, se.Session | None]] = [(f.name, te_s, None)]
-    else:
-        tr_s = whole(f)
+        first, te_s = within_split(f)
+        tr_s = [first]
+        targets = [(f.name, te_s, None)]
+    elif kind == "cross":
+        tr_s = [whole(f)]
         targets = [(g.name, tests[g.name][1], tests[g.name][0]) for g in others if g != f]
+    else:  # loso: the participant's other sessions train, f is the new donning
+        tr_s = [whole(g) for g in others if g != f]
+        targets = [(f.name, tests[f.name][1], tests[f.name][0])]
     rows, settings = [], []
     for name in pipelines:
         t0 = time.perf_counter()
         if name == "project":
-            setting, scorer = project(tr_s, profile, opts, forest, rotate_test)
+            setting, scorer = project(tr_s, profile, opts, forest)
         elif name == "paper":
             setting, scorer = paper(tr_s, seed)
         else:
             setting, scorer = lda(tr_s)
-        settings.append({"pipeline": name, "kind": kind, "train": f.name,
+        train_name = "+".join(t.name for t in tr_s) if kind == "loso" else f.name
+        settings.append({"pipeline": name, "kind": kind, "train": train_name,
                          "seconds": round(time.perf_counter() - t0, 1), **setting})
         for test_name, test, cal in targets:
             rows.append({"pipeline": name, "participant": part, "kind": kind,
-                         "train": f.name, "test": test_name, **scorer(test, cal)})
+                         "train": train_name, "test": test_name, **scorer(test, cal)})
     return rows, settings
 
 
 def run(data: Path, profile: str, seed: int, pipelines: tuple[str, ...],
         opts: training.Options, forest: str = "search", rotate_test: int = 0,
         progress: bool | None = None, n_jobs: int = 2,
-        kinds: tuple[str, ...] = ("within", "cross")) -> dict[str, Any]:
+        kinds: tuple[str, ...] = KINDS) -> dict[str, Any]:
     folders = sorted(p for p in data.iterdir() if p.is_dir())
     by_part: dict[str, list[Path]] = defaultdict(list)
     for f in folders:
@@ -214,7 +221,7 @@ def run(data: Path, profile: str, seed: int, pipelines: tuple[str, ...],
         tests = {k: (dn.rotated(c, rotate_test), dn.rotated(t, rotate_test))
                  for k, (c, t) in tests.items()}
     jobs = [(f, kind, by_part[f.name.split("-")[0]]) for f in folders for kind in kinds]
-    args = [(f, kind, others, tests, pipelines, profile, seed, opts, forest, rotate_test)
+    args = [(f, kind, others, tests, pipelines, profile, seed, opts, forest)
             for f, kind, others in jobs]
     rows: list[dict[str, Any]] = []
     settings: list[dict[str, Any]] = []
@@ -262,70 +269,77 @@ def _cell(v: dict[str, Any]) -> str:
             f"{v['spurious_changes_per_min']:.2f} | {100 * v['accuracy']:.1f} %")
 
 
+KIND_TITLES = {"cross": "Cross-session (train on one session, test each other session of "
+                        "the participant: a new donning, calibrated)",
+               "loso": "Leave one session out (train on the participant's other two "
+                       "sessions, test the third: a new donning, calibrated)",
+               "within": "Within-session (first halves train, second halves test)"}
+
+
 def goals(res: dict[str, Any]) -> list[str]:
     """The issue's goals, each with its numbers and met / not met."""
     s = res["summary"]
     if "project" not in s:
         return []
     out = []
-    cross, within = s["project"].get("cross", {}), s["project"].get("within", {})
-    parts = [p for p in cross if p != "all"]
-    for p in parts:
-        v = cross[p]
-        share = v["n_correct"] / v["n_events"]
-        lat = v["median_latency_s"]
-        ok = (share >= GOALS["cross_correct"] and lat is not None
-              and lat <= GOALS["cross_latency_s"]
-              and v["spurious_changes_per_min"] <= GOALS["cross_spurious_per_min"])
-        out.append(f"- cross-session {p}: {100 * share:.1f} % events (goal >= 92 %), median "
-                   f"latency {1000 * (lat or float('nan')):.0f} ms (<= 350), "
-                   f"{v['spurious_changes_per_min']:.2f} spurious/min (<= 1): "
-                   f"{'met' if ok else 'NOT met'}")
-    if "all" in within:
-        v = within["all"]
-        share = v["n_correct"] / v["n_events"]
+    for kind in ("cross", "loso"):
+        d = s["project"].get(kind)
+        if not d:
+            continue
+        parts = [p for p in d if p != "all"]
+        for p in [*parts, "all"]:
+            v = d[p]
+            share = v["n_correct"] / v["n_events"]
+            lat = v["median_latency_s"]
+            ok = (share >= GOALS["cross_correct"] and lat is not None
+                  and lat <= GOALS["cross_latency_s"]
+                  and v["spurious_changes_per_min"] <= GOALS["cross_spurious_per_min"])
+            out.append(f"- {kind} {p}: {100 * share:.1f} % events (goal >= 92 %), median "
+                       f"latency {'n/a' if lat is None else f'{1000 * lat:.0f}'} ms (<= 350), "
+                       f"{v['spurious_changes_per_min']:.2f} spurious/min (<= 1): "
+                       f"{'met' if ok else 'NOT met'}")
+        if "lda" in s and kind in s["lda"]:
+            lda = s["lda"][kind]
+            ahead = {p: (d[p]["n_correct"] > lda[p]["n_correct"]
+                         and d[p]["spurious_changes_per_min"]
+                         < lda[p]["spurious_changes_per_min"]) for p in [*parts, "all"]}
+            n = sum(ahead[p] for p in parts)
+            detail = "; ".join(f"{p} {d[p]['n_correct']} vs {lda[p]['n_correct']} events, "
+                               f"{d[p]['spurious_changes_per_min']:.2f} vs "
+                               f"{lda[p]['spurious_changes_per_min']:.2f}/min"
+                               for p in [*parts, "all"])
+            out.append(f"- {kind}: ahead of the LDA peer on correct events and spurious "
+                       f"changes pooled: {'yes' if ahead['all'] else 'no'}; on {n} of "
+                       f"{len(parts)} participants (goal: pooled and >= 3) -- {detail}")
+    w = s["project"].get("within", {}).get("all")
+    if w:
+        share = w["n_correct"] / w["n_events"]
         out.append(f"- within-session pooled: {100 * share:.1f} % events (goal >= 97 %): "
                    f"{'met' if share >= GOALS['within_correct'] else 'NOT met'}")
-    if "lda" in s and "cross" in s["lda"]:
-        lcross = s["lda"]["cross"]
-        ahead = []
-        for p in [*parts, "all"]:
-            a, b = cross[p], lcross[p]
-            ahead.append((p, a["n_correct"] > b["n_correct"]
-                          and a["spurious_changes_per_min"] < b["spurious_changes_per_min"],
-                          a["n_correct"], b["n_correct"], a["spurious_changes_per_min"],
-                          b["spurious_changes_per_min"]))
-        n = sum(1 for p, ok, *_ in ahead if ok and p != "all")
-        pooled_ok = [ok for p, ok, *_ in ahead if p == "all"][0]
-        detail = "; ".join(f"{p} {a}/{b} events, {c:.2f}/{d:.2f} per min"
-                           for p, _, a, b, c, d in ahead)
-        out.append(f"- ahead of the LDA peer cross-session (correct events and spurious "
-                   f"changes): pooled {'yes' if pooled_ok else 'no'}, {n} of {len(parts)} "
-                   f"participants (goal: pooled and >= 3) -- project/LDA: {detail}")
     return out
 
 
 def markdown(res: dict[str, Any]) -> str:
     s = res["summary"]
-    head = ("| participant | pipeline | cross-session correct events | median latency (ms) "
-            "| spurious/min | accuracy | within-session correct events | median latency "
-            "(ms) | spurious/min | accuracy |")
-    lines = [head, "|" + "---|" * 10]
-    parts = sorted({p for pipe in s.values() for kind in pipe.values() for p in kind},
-                   key=lambda p: (p == "all", p))
-    for p in parts:
-        for pipe in res["pipelines"]:
-            d = s.get(pipe, {})
-            c = d.get("cross", {}).get(p)
-            w = d.get("within", {}).get(p)
-            if c is None and w is None:
-                continue
-            lines.append(f"| {p} | {pipe} | {_cell(c) if c else '| | |'} | "
-                         f"{_cell(w) if w else '| | |'} |")
+    lines: list[str] = []
+    kinds = [k for k in ("cross", "loso", "within")
+             if any(k in s.get(p, {}) for p in res["pipelines"])]
+    for kind in kinds:
+        lines += [f"### {KIND_TITLES[kind]}", "",
+                  "| participant | pipeline | correct events | median latency (ms) "
+                  "| spurious/min | accuracy |", "|---|---|---|---|---|---|"]
+        parts = sorted({p for pipe in s.values() for p in pipe.get(kind, {})},
+                       key=lambda p: (p == "all", p))
+        for p in parts:
+            for pipe in res["pipelines"]:
+                v = s.get(pipe, {}).get(kind, {}).get(p)
+                if v is not None:
+                    lines.append(f"| {p} | {pipe} | {_cell(v)} |")
+        lines.append("")
     g = goals(res)
     if g:
-        lines += ["", "Goals (issue 10):", *g]
-    lines += ["", "| pipeline | kind | train | test | correct events | median latency (ms) "
+        lines += ["Goals (issue 10):", *g, ""]
+    lines += ["| pipeline | kind | train | test | correct events | median latency (ms) "
               "| spurious/min | accuracy |", "|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         lat = r["median_latency_s"]
@@ -347,7 +361,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path("build/evidence"))
     ap.add_argument("--jobs", type=int, default=2, help="training processes (default 2)")
-    ap.add_argument("--kinds", default="within,cross", help="within, cross or both")
+    ap.add_argument("--kinds", default=",".join(KINDS),
+                    help=f"comma-separated subset of {','.join(KINDS)}")
     ap.add_argument("--pipelines", default=",".join(PIPELINES),
                     help=f"comma-separated subset of {','.join(PIPELINES)}")
     ab = ap.add_argument_group("ablation (this project's pipeline)")
@@ -382,8 +397,8 @@ def main(argv: list[str] | None = None) -> int:
                             seed=args.seed).validate()
     t0 = time.perf_counter()
     kinds = tuple(k for k in args.kinds.split(",") if k)
-    if not kinds or any(k not in ("within", "cross") for k in kinds):
-        ap.error(f"--kinds: within and/or cross, got {args.kinds!r}")
+    if not kinds or any(k not in KINDS for k in kinds):
+        ap.error(f"--kinds: a subset of {','.join(KINDS)}, got {args.kinds!r}")
     res = run(args.data, args.profile, args.seed, pipes, opts, args.forest, args.rotate_test,
               n_jobs=max(1, args.jobs), kinds=kinds)
     res["seconds"] = round(time.perf_counter() - t0, 1)

@@ -32,7 +32,7 @@ from host.firmware import use_firmware
 from host.session import Session
 
 use_firmware()
-from core import features  # noqa: E402
+from core import featspec  # noqa: E402
 
 VOTES = (5, 9, 15, 25)  # frames (odd: no ties), 100..500 ms at 50 Hz
 PAPER_TREES = 50
@@ -100,7 +100,7 @@ class LdaPeer:
         best: tuple | None = None
         for w in self.windows:
             for st in self.steps:
-                sp = features.spec(features.TD, w, self.deadband, st)
+                sp = featspec.spec(featspec.TD, w, self.deadband, st)
                 streams = [ev.session_frames(s, "auto", sp) for s in sessions]
                 th.check_trainable(streams)
                 held = self._cv(streams)
@@ -152,7 +152,7 @@ class LdaPeer:
 def paper_pipeline(sessions: Sequence[Session], seed: int = 0,
                    folds: int = th.DEFAULT_FOLDS) -> th.Trained:
     """The paper's pipeline (module docstring), trained on ``sessions``."""
-    sp = features.spec(features.default_kind(sessions[0].rec.emg_mode))
+    sp = featspec.spec(featspec.default_kind(sessions[0].rec.emg_mode))
     streams = [ev.session_frames(s, "auto", sp) for s in sessions]
 
     def fit(X: np.ndarray, y: np.ndarray) -> Any:

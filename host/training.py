@@ -49,7 +49,7 @@ from host.firmware import use_firmware
 from host.session import Session
 
 use_firmware()
-from core import features, intent  # noqa: E402
+from core import featspec, features, intent  # noqa: E402
 
 RAW_WINDOWS = (16, 24, 40)  # raw samples: 80, 120, 200 ms
 RAW_STEPS = (4, 8)  # raw samples between refreshed vectors (20 ms, 40 ms)
@@ -75,8 +75,8 @@ class Options:
     ``host.evidence``'s ablation); augment, donnings: simulated re-donnings (module
     docstring)."""
 
-    raw_kinds: tuple[str, ...] = (features.TD,)
-    frame_kinds: tuple[str, ...] = (features.FRAME_TD,)
+    raw_kinds: tuple[str, ...] = (featspec.TD,)
+    frame_kinds: tuple[str, ...] = (featspec.FRAME_TD,)
     raw_windows: tuple[int, ...] = RAW_WINDOWS
     raw_steps: tuple[int, ...] = RAW_STEPS
     frame_windows: tuple[int, ...] = FRAME_WINDOWS
@@ -97,8 +97,8 @@ class Options:
     def validate(self) -> Options:
         for name in ("raw_kinds", "frame_kinds"):
             kinds = getattr(self, name)
-            want = features.EMG_RAW if name == "raw_kinds" else features.EMG_FILTERED
-            if not kinds or any(features.MODE_OF.get(k) != want for k in kinds):
+            want = featspec.EMG_RAW if name == "raw_kinds" else featspec.EMG_FILTERED
+            if not kinds or any(featspec.MODE_OF.get(k) != want for k in kinds):
                 raise Refused(f"{name} must be non-empty kinds of EMG mode {want:#04x}, "
                               f"got {kinds!r}")
         for name, lo, hi in (("raw_windows", features.DECIMATION, features.MAX_WINDOW),
@@ -135,15 +135,15 @@ class Options:
     def specs(self, emg_mode: int) -> list[dict[str, Any]]:
         """Every candidate feature spec for an EMG mode, in trial order."""
         out = []
-        if emg_mode == features.EMG_RAW:
+        if emg_mode == featspec.EMG_RAW:
             for kind in self.raw_kinds:
                 for w in self.raw_windows:
                     for st in self.raw_steps:
-                        out.append(features.spec(kind, w, self.deadband, st))
+                        out.append(featspec.spec(kind, w, self.deadband, st))
         else:
             for kind in self.frame_kinds:
-                for w in (self.frame_windows if kind == features.FRAME_TD else (1,)):
-                    out.append(features.spec(kind, w))
+                for w in (self.frame_windows if kind == featspec.FRAME_TD else (1,)):
+                    out.append(featspec.spec(kind, w))
         return out
 
 
@@ -315,7 +315,7 @@ def redonned(X: np.ndarray, spec: dict[str, Any], copies: int, seed: int,
     if copies <= 0:
         return X
     rng = np.random.default_rng(seed)
-    blocks = features.BLOCKS[spec.get("kind", features.ENVELOPE)]
+    blocks = featspec.BLOCKS[spec.get("kind", featspec.ENVELOPE)]
     out = [X]
     Xf = X.astype(np.float64)
     for _ in range(copies):

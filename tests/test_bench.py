@@ -13,7 +13,7 @@ from host.firmware import use_firmware
 from host.flash import build_image
 
 use_firmware()
-from core import features  # noqa: E402
+from core import featspec  # noqa: E402
 
 PAYLOADS = 240  # 480 raw samples -> 111 feature frames
 
@@ -27,7 +27,7 @@ def _tiny_package(out):
     data = train.Frames(X=X, y=y, t_s=np.arange(200) / 50.0, emg_mode=0x03)
     model = train.train_forest(data, n_estimators=2, max_depth=3, seed=0)
     return export_forest(model, out, model_id="bench-tiny", extra_manifest={
-        "features": features.spec(features.TD, 40, 2, 4)})
+        "features": featspec.spec(featspec.TD, 40, 2, 4)})
 
 
 def test_bench_pipeline_reports_every_figure(tmp_path) -> None:

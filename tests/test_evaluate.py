@@ -26,13 +26,13 @@ from host.firmware import use_firmware
 
 use_firmware()
 from core import donning as core_donning  # noqa: E402
-from core import features  # noqa: E402
+from core import featspec  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 MYO = DATA / "myo-readings"
 
 
-TD = features.spec(features.TD, 24, 2, 8)
+TD = featspec.spec(featspec.TD, 24, 2, 8)
 
 
 @pytest.fixture(scope="module")

@@ -124,7 +124,7 @@ class App:
     def _load_model(self):
         # core.modelpkg (package checks, ~10 KB of bytecode) only runs here, once at boot:
         # imported for the load and dropped after it, unless something else had it loaded
-        fresh = "core.modelpkg" not in sys.modules
+        fresh = "core.modelpkg" not in sys.modules and "core.featspec" not in sys.modules
         try:
             from core import modelpkg
 
@@ -149,6 +149,7 @@ class App:
             self._drop_model("model refused: %s; button only" % e)
         if fresh:
             _unload("core.modelpkg")
+            _unload("core.featspec")  # the feature spec check, done
 
     def _drop_model(self, why):
         self.intent = None
@@ -290,6 +291,7 @@ class App:
         if d is not None and d.feed(x, t):  # rest, open, close measured: map from now on
             self.cmap, level, text = d.finish(self.board.ROOT, self.cfg, self.model)
             self.donning = None
+            _unload("core.donning_run")  # the calibration's code, no longer needed
             self.envelope.reset()
             if self.intent is not None:
                 self.intent.reset()

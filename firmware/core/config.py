@@ -47,7 +47,8 @@ DEFAULTS = {
     "home_still_ms": 200,
     "home_timeout_ms": 6000,
     # donning calibration (core.donning): True runs it at the next boot (one-shot: rest,
-    # open, rest, close, cued by the LED and the armband); its map, for this model only
+    # open, rest, close, cued by the armband's vibration and the event log); its map, for
+    # this model only
     "donning_at_boot": False,
     "donning_model": "",
     "donning_shift": 0,  # electrodes: channel c + shift reads what the training saw on c

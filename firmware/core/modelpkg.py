@@ -23,7 +23,7 @@ import json
 import os
 import sys
 
-from core import donning, features
+from core import donning, featspec
 from core.config import _join
 
 PACKAGE_DIR = "package"
@@ -120,9 +120,9 @@ def verify(folder):
 
 def check_spec(manifest, emg_mode):
     """The features the model was trained on must be ones this device computes from the
-    EMG mode it runs (core.features.from_spec says why not). Returns the extractor."""
+    EMG mode it runs (core.featspec.from_spec says why not). Returns the extractor."""
     try:
-        ex = features.from_spec(manifest.get("features"), emg_mode)
+        ex = featspec.from_spec(manifest.get("features"), emg_mode)
     except ValueError as e:
         raise ModelError(str(e))
     if manifest.get("n_features") != ex.n_features:

@@ -4,7 +4,7 @@ from array import array
 
 import micropython
 
-from core import donning, intent, myo
+from core import donning, donning_run, intent, myo
 from core.features import FrameTD, RawEnvelope, RawTD
 from core.ringbuf import SLOT, PayloadRing
 
@@ -48,7 +48,7 @@ def test_td_features_donning_map_and_cue_procedure_with_heap_locked():
     s2 = array("l", [0] * 8)
     td = RawTD(24, 2, 8)
     cmap = donning.ChannelMap(3, [200, 300, 256, 256, 512, 128, 256, 700])
-    proc = donning.Procedure()
+    proc = donning_run.Procedure()
     frames = 0
     payload = myo.encode_raw([1, -2, 3, -4, 5, -6, 7, -8], [-8, 7, -6, 5, -4, 3, -2, 1])
     micropython.heap_lock()

@@ -25,7 +25,7 @@ from array import array
 
 from fakeboard import FakeBoard
 
-from core import config, donning, features, intent, modelpkg, myo
+from core import config, donning, featspec, intent, modelpkg, myo
 from core.app import GC_EVERY, MODE_BUTTON, MODE_EMG, App
 from core.ringbuf import SLOT
 from core.ticks import add
@@ -119,8 +119,8 @@ def bench_pipeline(src, root, repeat):
     alloc = 0
     alloc_frames = 0
     for rep in range(repeat):
-        fe = features.from_spec(spec, myo.EMG_RAW)
-        fx = features.from_spec(spec, myo.EMG_RAW)
+        fe = featspec.from_spec(spec, myo.EMG_RAW)
+        fx = featspec.from_spec(spec, myo.EMG_RAW)
         it.reset()
         filt = intent.Intent(clf, it.filter.size, it.thresholds.l_open, it.thresholds.l_close)
         probe = intent.Intent(clf, it.filter.size, it.thresholds.l_open, it.thresholds.l_close)

@@ -5,9 +5,10 @@ import os
 
 from fakeboard import FakeBoard, cfg, fresh, raises
 
-from core import donning
+from core import donning, donning_run
 from core.app import App
-from core.donning import GAIN_ONE, ChannelMap, Procedure
+from core.donning import GAIN_ONE, ChannelMap
+from core.donning_run import Procedure
 
 _cfg = cfg
 _fresh = fresh
@@ -47,27 +48,27 @@ def test_estimate_finds_the_rotation_of_a_rotated_band():
     ref = _means(OPEN, CLOSE)
     for k in range(8):
         new = _means(_roll(OPEN, k), _roll(CLOSE, k))
-        m = donning.estimate(ref, new, "none")
+        m = donning_run.estimate(ref, new, "none")
         assert m.shift == k, (k, m.shift)
         # mapped, the new donning's samples line up with the reference's electrodes
         assert list(m.apply(_roll(OPEN, k))) == OPEN
-    assert donning.estimate(ref, ref, "channel").identity
+    assert donning_run.estimate(ref, ref, "channel").identity
 
 
 def test_estimate_gains_per_channel_and_global():
     ref = _means(OPEN, CLOSE)
     twice = _means(OPEN, CLOSE, scale=2)  # every electrode reads twice as much
-    assert list(donning.estimate(ref, twice, "channel").gains) == [128] * 8
-    assert list(donning.estimate(ref, twice, "global").gains) == [128] * 8
+    assert list(donning_run.estimate(ref, twice, "channel").gains) == [128] * 8
+    assert list(donning_run.estimate(ref, twice, "global").gains) == [128] * 8
     weak = _means(OPEN[:7] + [50], CLOSE[:7] + [60])  # electrode 7 reads a quarter
-    g = list(donning.estimate(ref, weak, "channel", rotate=False).gains)
+    g = list(donning_run.estimate(ref, weak, "channel", rotate=False).gains)
     assert g[7] == 1024 and g[:7] == [GAIN_ONE] * 7  # (200 + 240) / (50 + 60) = 4
     dead = _means(OPEN[:7] + [0], CLOSE[:7] + [0], rest=[20] * 7 + [0])
-    assert donning.estimate(ref, dead, "channel", rotate=False).gains[7] == 1024  # clamped
+    assert donning_run.estimate(ref, dead, "channel", rotate=False).gains[7] == 1024  # clamped
     no_close = [ref[0], ref[1], None]
-    assert donning.estimate(no_close, no_close).identity  # open alone is enough
-    raises(ValueError, donning.estimate, ref, [ref[0], None, ref[2]])
-    raises(ValueError, donning.estimate, ref, ref, "sometimes")
+    assert donning_run.estimate(no_close, no_close).identity  # open alone is enough
+    raises(ValueError, donning_run.estimate, ref, [ref[0], None, ref[2]])
+    raises(ValueError, donning_run.estimate, ref, ref, "sometimes")
 
 
 def test_procedure_cues_and_measures_each_phase_after_the_reaction():
@@ -111,7 +112,7 @@ def _constant_forest_package(root, reference):
     import json
     import struct
 
-    from core import features, forest
+    from core import featspec, forest
 
     blob = (struct.pack(forest.HEADER, forest.MAGIC, forest.VERSION, 32, 1, 1,
                         forest.SCALE_SHIFT, forest.FEAT_SHIFT, 0)
@@ -124,7 +125,7 @@ def _constant_forest_package(root, reference):
     with open(root + "/package/forest.bin", "wb") as f:
         f.write(blob)
     manifest = {"format": 2, "model_id": "tiny", "backend": "compact", "classes": [0, 1],
-                "open_index": 1, "n_features": 32, "features": features.spec("td", 24, 2, 4),
+                "open_index": 1, "n_features": 32, "features": featspec.spec("td", 24, 2, 4),
                 "l_open": 600, "l_close": 600, "median_window_s": 0.5,
                 "donning_reference": reference, "donning": {"gains": "channel",
                                                             "rotate": True},

@@ -3,7 +3,7 @@ core/features.py), the refresh step, mode 0x01 features, and the spec the manife
 carries. Runs under CPython and MicroPython."""
 from fakeboard import LCG, raises
 
-from core import features
+from core import featspec
 from core.features import FrameTD, FrameValues, RawEnvelope, RawTD
 
 # channel 0 only; every other channel stays 0
@@ -104,26 +104,26 @@ def test_envelope_keeps_the_papers_definition():
 
 def test_spec_round_trip_and_refusals():
     for kind, mode in (("td", 3), ("envelope", 3), ("frame", 1), ("frame_td", 1)):
-        s = features.spec(kind)
-        ex = features.from_spec(s, mode)
-        assert ex.n_features == s["n_features"] == features.n_features(kind)
-    td = features.from_spec(features.spec("td", 16, 3, 8), 3)
+        s = featspec.spec(kind)
+        ex = featspec.from_spec(s, mode)
+        assert ex.n_features == s["n_features"] == featspec.n_features(kind)
+    td = featspec.from_spec(featspec.spec("td", 16, 3, 8), 3)
     assert (td.window, td.deadband, td.step) == (16, 3, 8)
     old = {"emg_mode": 3, "rate_hz": 50, "channels": list(range(8)), "envelope_window": 30}
-    assert features.from_spec(old, 3).window == 30  # packages from before kind/version
+    assert featspec.from_spec(old, 3).window == 30  # packages from before kind/version
     bad = [
-        (dict(features.spec("td"), version=1), "v1"),
-        (dict(features.spec("td"), kind="wavelet"), "wavelet"),
-        (dict(features.spec("td"), n_features=8), "makes 32"),
-        (dict(features.spec("td"), window=300), "4..255"),
-        (dict(features.spec("td"), emg_mode=1), "EMG mode"),
-        (features.spec("frame_td"), "EMG mode"),
-        (dict(features.spec("td"), rate_hz=100), "100 Hz"),
-        (dict(features.spec("envelope"), envelope_window=30), "differ"),
+        (dict(featspec.spec("td"), version=1), "v1"),
+        (dict(featspec.spec("td"), kind="wavelet"), "wavelet"),
+        (dict(featspec.spec("td"), n_features=8), "makes 32"),
+        (dict(featspec.spec("td"), window=300), "4..255"),
+        (dict(featspec.spec("td"), emg_mode=1), "EMG mode"),
+        (featspec.spec("frame_td"), "EMG mode"),
+        (dict(featspec.spec("td"), rate_hz=100), "100 Hz"),
+        (dict(featspec.spec("envelope"), envelope_window=30), "differ"),
     ]
     for s, why in bad:
         try:
-            features.from_spec(s, 3)
+            featspec.from_spec(s, 3)
         except ValueError as e:
             assert why in str(e), (why, str(e))
         else:
