@@ -96,6 +96,31 @@ def whole(folder: Path) -> se.Session:
     return se.load_myo_folder(folder)
 
 
+def onsets_ms(folder: Path) -> list[float]:
+    """When the EMG itself changes after each label change of the wrist-extension file:
+    the time from the change to the half-way point of the 8 channels' summed |x| (100 ms
+    moving mean) between its level 1-2 s before and 1-2 s after. No classifier can be
+    faster than the muscle; with a median filter of w frames the command follows about
+    w / 2 frames later still. Negative: the participant moved before the cue."""
+    r = ds.load_myo_readings_session(folder)[ds.MYO_READINGS_WRIST_EXTENSION]
+    a = np.abs(r.emg.astype(np.float64)).sum(axis=1)
+    k = max(1, int(round(0.1 * r.rate_hz)))
+    m = np.convolve(a, np.ones(k) / k, mode="same")
+    fs = r.rate_hz
+    out = []
+    for i in (np.flatnonzero(np.diff(r.labels)) + 1).tolist():
+        lo, hi = i - int(2 * fs), i + int(2 * fs)
+        if lo < 0 or hi > len(m):
+            continue
+        before, after = m[lo:i - int(fs)].mean(), m[i + int(fs):hi].mean()
+        seg = m[i - int(fs):i + int(fs)]
+        half = (before + after) / 2
+        cross = np.flatnonzero(seg > half if after > before else seg < half)
+        if cross.size:
+            out.append(1000.0 * (int(cross[0]) - int(fs)) / fs)
+    return out
+
+
 # ------------------------------------------------------------------------- pipelines
 
 
@@ -241,7 +266,10 @@ def run(data: Path, profile: str, seed: int, pipelines: tuple[str, ...],
             settings += st
             bar.update(1)
     bar.close()
+    onset = {p: float(np.median([v for f in fs for v in onsets_ms(f)]))
+             for p, fs in by_part.items()}
     return {"profile": profile, "seed": seed, "pipelines": list(pipelines),
+            "emg_onset_ms": onset,
             "options": {**opts.__dict__, "forest": forest, "rotate_test": rotate_test},
             "rows": rows, "settings": settings, "summary": summarise(rows)}
 
@@ -339,6 +367,11 @@ def markdown(res: dict[str, Any]) -> str:
     g = goals(res)
     if g:
         lines += ["Goals (issue 10):", *g, ""]
+    if res.get("emg_onset_ms"):
+        lines += ["EMG onset after the label change (median over the extension files: the "
+                  "muscle's own latency, before any classifier or filter): "
+                  + ", ".join(f"{p} {v:.0f} ms" for p, v in sorted(res["emg_onset_ms"].items())),
+                  ""]
     lines += ["| pipeline | kind | train | test | correct events | median latency (ms) "
               "| spurious/min | accuracy |", "|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
