@@ -268,7 +268,9 @@ def training_markdown(rep: dict[str, Any]) -> str:
         f"- forest: {f['n_estimators']} trees, depth {f['max_depth']}, {f['n_nodes']} nodes "
         f"(profile {rep['profile']} limits {rep['limits']}), seed {rep['seed']}",
         f"- cross-validation: {rep['cv']['cycles']} open/close cycles in {rep['cv']['folds']} "
-        "folds",
+        "folds" + (f", each held-out cycle scored as recorded and as "
+                   f"{rep['cv']['donnings']} simulated other donnings (the grid's events "
+                   "count every one)" if rep["cv"].get("donnings") else ""),
         f"- features: {sp.get('kind', 'envelope')} ({sp.get('n_features', 8)} per frame), "
         f"window {sp.get('window', sp.get('envelope_window'))} samples, step "
         f"{sp.get('step', 4)}" + (f", deadband {sp['deadband']}" if "deadband" in sp else ""),

@@ -493,7 +493,11 @@ def choose(points: Sequence[GridPoint], margin: int = DEFAULT_MARGIN,
     robust = sum(1 for r in rob_sus if r == 0)
     best = min(range(len(points)), key=key)
     warning = None
-    if robust:
+    if robust and margin == 0:
+        why = (f"{feasible} of {len(points)} pairs had no spurious change during sustained "
+               "intent; of those, most correct events, then fewest spurious changes, then "
+               "lowest latency")
+    elif robust:
         why = (f"{feasible} of {len(points)} pairs had no spurious change during sustained "
                f"intent, {robust} with none at their neighbours either (+-{margin} grid "
                "step); of those, most correct events at the worst neighbour, then at the "
