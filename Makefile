@@ -14,32 +14,69 @@ TRAIN   ?=
 TEST    ?=
 CAL     ?=
 DONNING ?=
+COST    ?= 62
+SOAK_H  ?= 4
+SEEDS   ?= 3
 
-.PHONY: setup demo replay test bench lint typecheck clean flash run
+.PHONY: setup demo replay test bench faults soak lint typecheck clean flash run conformance fuzz attacks
 
+# setup: the venv, then the device's MicroPython (v1.28.0, 32-bit unix port, firmware frozen
+# in) from ../shared/vendor, cached under build/micropython by a hash of what it is built
+# from (codegen/unixport.py): a no-op unless a frozen file or a build flag changed.
 setup: $(STAMP)
+	@$(PY) -m codegen.unixport || echo "setup: no 32-bit build; the emulator falls back to the 64-bit wrapper"
 
 $(STAMP): requirements.txt pyproject.toml
+	@dpkg -s gcc-multilib >/dev/null 2>&1 || (apt-get update -q && apt-get install -y -q gcc-multilib) \
+		|| echo "setup: gcc-multilib not installed (the 32-bit build will fail)"
+	@# Debian's Chromium and its driver: the clinic page's browser test (never a browser download)
+	@(dpkg -s chromium >/dev/null 2>&1 && dpkg -s chromium-driver >/dev/null 2>&1) \
+		|| (apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium chromium-driver) \
+		|| echo "setup: chromium not installed (the clinic's browser test will be skipped)"
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -r requirements.txt
 	$(PY) -m pip install -q --no-deps -e .
 	touch $(STAMP)
 
-demo: $(STAMP)
-	$(PY) -m hil.study --out $(BUILD)/study
+demo: setup
+	$(PY) -m hil.study --out $(BUILD)/study --seeds $(SEEDS)
 
 # replay: TRAIN=recording TEST=recording [PACKAGE=dir] [CAL=recording | DONNING=1]; else SESSION halves
-replay: $(STAMP)
+replay: setup
 	$(PY) -m hil.demo --profile $(PROFILE) --build $(BUILD)/demo \
 		$(if $(TEST),--test $(TEST) $(if $(TRAIN),--train $(TRAIN)) \
 		$(if $(CAL),--calibration $(CAL)) $(if $(DONNING),--donning),--session $(SESSION)) \
 		$(if $(PACKAGE),--package $(PACKAGE))
 
-test: $(STAMP)
+test: setup
 	$(PY) -m pytest
 
-bench: $(STAMP)
+# MicroPython's own tests/multi_bluetooth against the emulated bluetooth module (two
+# instances on the emulated radio), the table of README "Conformance"; make test runs the
+# same (tests/test_conformance.py), and a third-party Myo client (pymyo) beside it
+conformance: setup
+	$(PY) -m hil.conformance --out $(BUILD)/conformance
+
+# every single fault of docs/safety.md in the emulator, the long ones too, with the cost
+# model on (COST=0: deterministic, as make test runs it); exit 1 if any ends unsafe
+faults: setup
+	$(PY) -m hil.faults --out $(BUILD)/faults --cost $(COST)
+
+# every decoder and parser, FUZZ_N mutated inputs each (1e6), FUZZ_SEED to replay one
+FUZZ_N ?= 1000000
+fuzz: setup
+	$(PY) -m tests.fuzz --n $(FUZZ_N) $(if $(FUZZ_SEED),--seed $(FUZZ_SEED))
+
+# every security hole of issue 11 tried again, the table in build/attacks.md
+attacks: setup
+	$(PY) -m tests.attacks
+
+# hours of emulated wear (SOAK_H, default 4; SOAK_H=24 for a day) with the cost model on
+soak: setup
+	$(PY) -m hil.soak --hours $(SOAK_H) --cost $(COST) --out $(BUILD)/soak
+
+bench: setup
 	$(PY) -m hil.bench --profile $(PROFILE) --build $(BUILD)/bench
 	$(PY) -m hil.bench_link --build $(BUILD)/bench
 	$(PY) -m codegen.bench --build $(BUILD)/bench
@@ -47,19 +84,20 @@ bench: $(STAMP)
 
 # firmware + model package into the emulated flash ($(FLASH)), or onto a board: PORT=/dev/ttyACM0.
 # The package: PACKAGE=dir, else build/demo/package (make demo), else one trained the same way.
-flash: $(STAMP)
+flash: setup
 	$(PY) -m host.flash --profile $(PROFILE) --session $(SESSION) --build $(BUILD) \
-		--flash $(FLASH) $(if $(PACKAGE),--package $(PACKAGE)) $(if $(PORT),--port $(PORT))
+		--flash $(FLASH) $(if $(PACKAGE),--package $(PACKAGE)) $(if $(PORT),--port $(PORT)) \
+		$(if $(KEY),--key-file $(KEY))
 
 # boot the emulated flash in the rig, replaying the session's test half for RUN_S seconds
-run: $(STAMP)
-	$(PY) -m host.flash run --profile $(PROFILE) --session $(SESSION) --flash $(FLASH) \
+run: setup
+	$(PY) -m hil.run --profile $(PROFILE) --session $(SESSION) --flash $(FLASH) \
 		--seconds $(RUN_S)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
-typecheck: $(STAMP)
+typecheck: setup
 	$(PY) -m codegen.typecheck
 
 clean:

@@ -22,74 +22,46 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from codegen import unixport
 from codegen.export import export_forest
+from codegen.measure import unix_march
 from hil.emg_source import Replay
 from hil.plant import Plant, PlantParams
 from hil.rig import Rig, RunResult
-from host import cli, train, training
 from host import donning as dn
 from host import evaluate as ev
+from host import package as hpackage
 from host import session as se
 from host import thresholds as th
-from host.datasets import (
-    MYO_READINGS_FIST,
-    MYO_READINGS_REST,
-    MYO_READINGS_WRIST_EXTENSION,
-    OPEN,
-    Recording,
-    concat,
-    load_myo_readings_session,
-    slice_time,
-)
+from host import training
+from host.data import DATA, Split, session_folder, split_session  # noqa: F401 (demo's API)
+from host.datasets import OPEN, Recording
 from host.evaluate import ground_truth, offline_commands  # noqa: F401 (also demo's API)
 from host.firmware import use_firmware
 from host.flash import build_image, install_emulated
 
 use_firmware()
-from core import config, myo  # noqa: E402
+from core import myo  # noqa: E402
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "myo-readings"
 BOOT_TO_STREAM_S = 1.0  # boot, scan, connect, configure the armband: ~0.4 s, with margin
-
-
-@dataclass
-class Split:
-    train: train.Frames
-    test: Recording
-
-
-def split_session(folder: Path, train_share: float = 0.5) -> Split:
-    """First `train_share` of every gesture file trains; the rest of the open (wrist
-    extension) and fist files, back to back, is the stream the device sees."""
-    sess = load_myo_readings_session(folder)
-    parts, rest = [], []
-    for g in (MYO_READINGS_REST, MYO_READINGS_WRIST_EXTENSION, MYO_READINGS_FIST):
-        rec = sess[g]
-        cut = rec.duration_s * train_share
-        parts.append(train.frames(slice_time(rec, 0.0, cut)))
-        if g != MYO_READINGS_REST:
-            rest.append(slice_time(rec, cut, rec.duration_s + 1.0))
-    return Split(train=train.stack(parts), test=concat(rest))
 
 
 def manifest_extra() -> dict:
     """Feature spec and control parameters the package carries to the device: the paper's
     envelope, with the firmware's default thresholds (fixtures and `make flash`)."""
-    cfg = config.DEFAULTS
-    return cli.manifest_extra(myo.EMG_RAW, cfg["l_open"], cfg["l_close"])
+    return hpackage.default_manifest_extra()
 
 
 def device_config(plant: PlantParams, stroke_mm: float, emg_mode: int = 0x03) -> dict:
     """What calibration writes to config.json for this emulated hand."""
-    return {"mode": "emg", "emg_mode": emg_mode, "stroke_mm": stroke_mm,
-            "loadcell_counts_per_n": plant.counts_per_n}
+    return dict(hpackage.device_config(stroke_mm, plant.counts_per_n), emg_mode=emg_mode)
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -100,10 +72,7 @@ def resolve(name: str) -> Path:
     p = Path(name)
     if p.exists():
         return p
-    if (DATA / name).is_dir():
-        return DATA / name
-    raise FileNotFoundError(f"{name}: no such file or folder, nor a shipped session "
-                            f"({', '.join(sorted(q.name for q in DATA.iterdir() if q.is_dir()))})")
+    return session_folder(name)  # or one error saying where recordings were looked for
 
 
 def load(name: str) -> se.Session:
@@ -137,16 +106,18 @@ def train_package(sessions: list[se.Session], out: Path, profile: str, seed: int
     names = "+".join(s.name for s in sessions)
     pkg = export_forest(tr.model, out, model_id=f"{names}-s{seed}", profile=profile,
                         train_data=(X, y),
-                        extra_manifest=cli._trained_extra(sessions[0].rec.emg_mode, tr,
+                        extra_manifest=hpackage.trained_extra(sessions[0].rec.emg_mode, tr,
                                                           {"sessions": [s.name for s in
                                                                         sessions]}))
     return pkg.dir
 
 
 def replay(package: Path, test: se.Session, build: Path, profile: str, seed: int = 0,
-           cmap: Any = None) -> dict:
+           cmap: Any = None, interp: unixport.Interpreter | None = None) -> dict:
     """Flash the package, stream the test session into the firmware, compare with the
-    offline evaluation frame for frame and score the firmware's commands."""
+    offline evaluation frame for frame and score the firmware's commands. interp: the
+    MicroPython to run the firmware in (default the emulator's, the 32-bit frozen build);
+    another one gets the firmware as .mpy files compiled for it."""
     pkg = ev.load_package(package)
     test = even(test)
     rec = test.rec
@@ -154,15 +125,35 @@ def replay(package: Path, test: se.Session, build: Path, profile: str, seed: int
     cfg = device_config(plant_params, 20.0, rec.emg_mode)
     if cmap is not None and not cmap.identity:
         cfg.update(cmap.as_config(), donning_model=str(pkg.manifest["model_id"]))
-    image = build_image("emu", build / "image")
+    if interp is None:
+        image = build_image("emu", build / "image")
+    else:
+        image = build_image("emu", build / "image", march=unix_march(interp),
+                            frozen=interp.frozen)
     flash = install_emulated(image, build / "flash", pkg.dir, cfg)
     (flash / "events.log").unlink(missing_ok=True)
     src = Replay(rec.emg, rec.rate_hz, rec.emg_mode)
     rig = Rig(flash, Plant(plant_params, seed=seed), src, profile=profile)
+    if interp is not None:
+        rig.micropython = interp.path
     rig.effort = _effort_from(rec, src)
+    cpu0 = _cpu_s()
     res = rig.run(BOOT_TO_STREAM_S + rec.span_s + 0.5)
+    rig_s, fw_s = (b - a for a, b in zip(cpu0, _cpu_s(), strict=True))
     offline = ev.evaluate(pkg, test, cmap=cmap)
-    return report(res, offline, pkg.manifest, rec)
+    out = report(res, offline, pkg.manifest, rec)
+    # the wall-clock speed depends on what else the machine runs; the CPU time the two
+    # processes took does not (much): lockstep, they never run at once
+    out["cpu_s"] = {"rig": round(rig_s, 3), "firmware": round(fw_s, 3)}
+    out["speed_cpu_x"] = round(res.sim_s / (rig_s + fw_s), 1) if rig_s + fw_s > 0 else None
+    return out
+
+
+def _cpu_s() -> tuple[float, float]:
+    """CPU seconds (user + system) of this process and of its finished children."""
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime, kids.ru_utime + kids.ru_stime
 
 
 def _effort_from(rec: Recording, src: Replay):
@@ -215,9 +206,11 @@ def report(res: RunResult, offline: ev.Evaluation, manifest: dict, rec: Recordin
 
 
 def run(session: str, profile: str, build: Path, trees: int | None = None,
-        depth: int | None = None, seed: int = 0) -> dict:
+        depth: int | None = None, seed: int = 0,
+        interp: unixport.Interpreter | None = None) -> dict:
     """Within one shipped session: the first halves train, the second halves stream (the
-    old `make replay SESSION=...`). ``trees`` pins the forest (else cross-validated)."""
+    old `make replay SESSION=...`). ``trees`` pins the forest (else cross-validated);
+    interp as in :func:`replay`."""
     from host import evidence
     tr_s, te_s = evidence.within_split(resolve(session))
     opts = training.Options(seed=seed)
@@ -232,8 +225,8 @@ def run(session: str, profile: str, build: Path, trees: int | None = None,
     y = np.concatenate([s.labels[s.labelled] for s in tr.streams]).astype(np.int64)
     pkg = export_forest(tr.model, build / "package", model_id=f"{session}-s{seed}",
                         profile=profile, train_data=(X, y),
-                        extra_manifest=cli._trained_extra(tr_s.rec.emg_mode, tr))
-    return replay(pkg.dir, te_s, build, profile, seed)
+                        extra_manifest=hpackage.trained_extra(tr_s.rec.emg_mode, tr))
+    return replay(pkg.dir, te_s, build, profile, seed, interp=interp)
 
 
 def print_report(out: dict) -> None:
@@ -248,7 +241,8 @@ def print_report(out: dict) -> None:
         print(f"donning calibration on the device: {'; '.join(out['donning'])}")
     print(f"replayed {out['test']} ({out['test_s']} s, EMG mode {out['emg_mode']:#04x} at "
           f"{out['rate_hz']:.1f} Hz) into the firmware: {out['test_frames']} frames at "
-          f"{out['speed_x']}x real time")
+          f"{out['speed_x']}x real time ({out['speed_cpu_x']}x on the CPU time the rig and "
+          "the firmware took)")
     print(f"accuracy        {100 * out['accuracy']:.1f} %")
     print(f"correct events  {out['correct_events']}/{out['events']}")
     lat = s["median_latency_s"]
@@ -285,30 +279,34 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("give --train (or --package) and --test, or --session")
     if args.test and not (args.train or args.package):
         ap.error("--test needs --train or --package")
-    cal = None
-    if args.test:
-        if args.donning:
-            cal, test = donning_from_start(args.test)
-        else:
-            test = load(args.test)
-        train_sessions = [load(t) for t in args.train or []]
-    else:  # one session: the first halves train, the second halves stream
-        from host import evidence
-        first, test = evidence.within_split(resolve(args.session or "12345-1"))
-        train_sessions = [first]
-    if args.calibration:
-        cal = load(args.calibration)
-    package = args.package or train_package(train_sessions, args.build / "package",
-                                            args.profile, args.seed)
-    cmap = None
-    if cal is not None:
-        pkg = ev.load_package(package)
-        if pkg.reference is None:
-            raise SystemExit(f"{package}: no donning reference to calibrate against")
-        opts = pkg.manifest.get("donning") or {}
-        cmap = dn.calibrate(pkg.reference, cal, opts.get("gains", "channel"),
-                            opts.get("rotate", True))
-    out = replay(package, test, args.build, args.profile, args.seed, cmap)
+    try:
+        cal = None
+        if args.test:
+            if args.donning:
+                cal, test = donning_from_start(args.test)
+            else:
+                test = load(args.test)
+            train_sessions = [load(t) for t in args.train or []]
+        else:  # one session: the first halves train, the second halves stream
+            from host import evidence
+            first, test = evidence.within_split(resolve(args.session or "12345-1"))
+            train_sessions = [first]
+        if args.calibration:
+            cal = load(args.calibration)
+        package = args.package or train_package(train_sessions, args.build / "package",
+                                                args.profile, args.seed)
+        cmap = None
+        if cal is not None:
+            pkg = ev.load_package(package)
+            if pkg.reference is None:
+                raise SystemExit(f"{package}: no donning reference to calibrate against")
+            opts = pkg.manifest.get("donning") or {}
+            cmap = dn.calibrate(pkg.reference, cal, opts.get("gains", "channel"),
+                                opts.get("rotate", True))
+        out = replay(package, test, args.build, args.profile, args.seed, cmap)
+    except FileNotFoundError as e:  # no recordings there: say where, and how to point
+        print(f"replay: {e}", file=sys.stderr)
+        return 3
     print_report(out)
     (args.build / "report.json").write_text(json.dumps(out, indent=1, default=str))
     return 0 if all(out["frame_for_frame"].values()) else 1

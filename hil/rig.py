@@ -2,11 +2,22 @@
 lockstep with the emulated world (plant, armband, button, faults).
 
 The firmware's emulated board blocks in every `sleep_until` on one sync over a pipe;
-the rig advances the plant to the requested wake time (stopping at scripted events on
-the way), hands over the notifications the armband sent meanwhile with their own
-timestamps, the newest HX711 conversion, encoder count and button, and replies. The
-virtual clock therefore only moves when the firmware waits, so runs are deterministic
-and as fast as the two processes can exchange messages.
+the rig advances the plant to the requested wake time (applying each motor and clutch
+command at the instant the firmware gave it, stopping at scripted events on the way),
+hands over the radio events of the coming period with their own timestamps (the board
+delivers each when its clock passes it, in the middle of a step if need be), the newest
+HX711 conversion, encoder count, button, USB FIFO room and injected faults, and replies.
+
+Time. With `cost_factor` 0 (the default) the firmware's computation takes no virtual
+time: runs are deterministic and as fast as the two processes can exchange messages.
+With a cost factor (hil/cost.py) every step costs the CPU time the interpreter spent on
+it times the factor, so overruns, garbage-collection pauses and hangs show.
+
+Watchdog. The board reports when the firmware last fed its watchdog and its timeout;
+a step that runs past the deadline, a firmware that hangs (`Rig.hang`, or no sync for
+`stall_timeout_s` of wall time with the watchdog armed) or sleeps past it is reset there:
+the process is killed, the pins reset (motor off, clutch open) and it boots again
+`reset_boot_s` later with the reset cause "watchdog".
 
 Power cuts (`Rig.power_cut`): at the cut the firmware process is killed (SIGKILL, no
 clean shutdown: what it had not written is lost, as on a board), the plant runs on alone
@@ -18,6 +29,7 @@ where it was): the plant time of each power-on is in `RunResult.boots`.
 
 from __future__ import annotations
 
+import binascii
 import bisect
 import heapq
 import os
@@ -25,7 +37,6 @@ import re
 import select
 import struct
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -34,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from codegen import unixport
 from hil.ble_host import EmulatedHostAdapter
 from hil.emg_source import Replay
 from hil.myo import EmulatedMyo
@@ -44,15 +56,21 @@ from host.firmware import use_firmware
 use_firmware()
 from core import frames, link, telemetry  # noqa: E402
 
-MICROPYTHON = Path(sys.executable).parent / "micropython"
-SYNC = struct.Struct("<BQhBH")
-REPLY = struct.Struct("<BQiBBiH")
-EVENT = struct.Struct("<QBH")
+MICROPYTHON = unixport.select().path  # the device's v1.28.0, 32-bit, firmware frozen in
+SYNC = struct.Struct("<BIIhBBIHBH")  # firmware/boards/emu.py _SYNC_FMT
+ACT = struct.Struct("<IhB")
+REPLY = struct.Struct("<BIiBBiHBH")
+EVENT = struct.Struct("<IBH")
 REQ = struct.Struct("<BH")
 U16 = struct.Struct("<H")
 MASK = 0x3FFFFFFF
 HEAPS = {"esp32s3": "192K", "esp32": "96K"}
 OFF_STEP_US = 10_000  # plant steps while the board is unpowered
+LOOKAHEAD_US = 7_500  # radio events sent ahead: one connection interval, so nothing the
+# firmware asks for in the coming step can be answered inside the window already sent
+F_HANG, F_ENCODER_IO, F_CONSOLE_MEM = 1, 2, 4  # reply fault bits (firmware/boards/emu.py)
+NO_HOST_ROOM = 0xFFFF  # nobody has the port open: writes go nowhere, never fill
+PACE_LAG_S = 0.02  # with max_speed: how far behind the pace the rig may catch up
 
 
 class RigError(RuntimeError):
@@ -64,8 +82,10 @@ class Boot:
     """One power-on of the firmware within a run."""
     t0_us: int  # plant time of the power-on: the firmware's clock reads 0 here
     console_start: int  # index of its first line in RunResult.console
-    returncode: int | None = None  # -9: killed by a power cut
+    returncode: int | None = None  # -9: killed by a power cut or the watchdog
     encoder0: int = 0  # plant encoder count at power-on: the board's counter starts at 0
+    cause: str = "power-on"  # why it booted: "power-on" or "watchdog"
+    ended: str = ""  # how it ended: "", "power cut", "watchdog"
 
 
 @dataclass
@@ -82,6 +102,24 @@ class RunResult:
     syncs: int = 0
     messages: list[tuple[float, int, bytes]] = field(default_factory=list)
     boots: list[Boot] = field(default_factory=list)
+    worst_step_us: int = 0  # longest computation between a reply and the next sync (boot
+    # excluded): a control step with everything the loop does after it (log, collection)
+    overruns: int = 0  # syncs whose computation ended after the wake time they asked for
+    resets: list[tuple[int, str]] = field(default_factory=list)  # (plant us, why)
+    flash: Path = Path(".")  # the flash folder the firmware ran from (events.log there)
+    work_ms: dict[int, int] = field(default_factory=dict)  # whole ms of work -> syncs
+
+    def work_percentile(self, q: float) -> int:
+        """The q-th percentile (0..100) of the computation between syncs, in whole ms."""
+        total = sum(self.work_ms.values())
+        if not total:
+            return 0
+        seen = 0
+        for ms in sorted(self.work_ms):
+            seen += self.work_ms[ms]
+            if seen >= q / 100 * total:
+                return ms
+        return max(self.work_ms)
 
     def boot_console(self, i: int) -> list[str]:
         """Console lines of the i-th power-on (times in that boot's own clock)."""
@@ -99,7 +137,7 @@ class RunResult:
 TEL_FIELDS = ["t_us", "frame", "p_open", "p_open2", "command", "mode", "faults", "x", "force",
               "duty", "rejects", "corrupt"] + [f"e{i}" for i in range(8)] + ["sent_us"]
 # e0..e7: the frame's features; sent_us: when the record left the device
-TRACE_FIELDS = ["t_us", "x_mm", "hand_mm", "tension_n", "duty", "led"]
+TRACE_FIELDS = ["t_us", "x_mm", "hand_mm", "tension_n", "duty", "led", "clutch"]
 
 
 @dataclass
@@ -118,6 +156,15 @@ class Rig:
     device_id: str = "e0e0e0e0e0e00001"
     max_speed: float | None = None  # cap on virtual / wall time, for interactive hosts
     cuts: list[tuple[int, int]] = field(default_factory=list)  # power_cut: (at, off) us
+    micropython: Path = MICROPYTHON  # another interpreter: its image must match (frozen or not)
+    cost_factor: float = 0.0  # virtual us per CPU us of the interpreter (hil/cost.py)
+    reset_boot_s: float = 0.5  # a watchdog reset to main.py running again
+    faults: int = 0  # F_* bits in every reply from now on (Rig.inject)
+    notify_credit: int = 12  # BLE notifications the stack can queue per period (NimBLE
+    # mbufs); fewer and gatts_notify fails with ENOMEM, as real stacks do under load
+    keep: bool = True  # record the trace, telemetry and conversions (False: a long soak
+    # keeps only the console and the counters)
+    stopping: bool = field(default=False, init=False)  # stop(): end at the next sync
 
     def __post_init__(self) -> None:
         if self.myo is None:
@@ -134,80 +181,165 @@ class Rig:
         self.cuts.append((round(at_s * 1e6), round(off_s * 1e6)))
         self.cuts.sort()
 
+    def stop(self) -> None:
+        """End the run at the next sync (from another thread: a host that is done)."""
+        self.stopping = True
+
+    def inject(self, bits: int, on: bool = True) -> None:
+        """Board-level faults from the next reply on: F_HANG (the firmware stops in a
+        driver), F_ENCODER_IO (encoder reads raise), F_CONSOLE_MEM (logging raises)."""
+        self.faults = self.faults | bits if on else self.faults & ~bits
+
     def run(self, duration_s: float) -> RunResult:
         heap = self.heap or HEAPS[self.profile]
         console: list[str] = []
         power: _Power | None = self._power_on(heap, console, 0)  # as before: plant clock
         boots = [power.boot]
         end_us = round(duration_s * 1e6)
-        wall0 = time.perf_counter()
+        wall0 = pace0 = time.perf_counter()  # pace0: wall time of virtual 0 (max_speed)
         trace: list[tuple] = []
         conversions: list[tuple] = []
         tap = Tap()
         syncs = 0
+        worst = overruns = 0
+        work: dict[int, int] = {}  # ms of computation per sync -> syncs
+        resets: list[tuple[int, str]] = []
         myo = self.myo
         assert myo is not None and self.serial is not None
+        act = (0, 0)  # duty, clutch in force
+        t_ref = 0  # plant time of the last reply (the board's clock base)
+        wdt: tuple[int, int] | None = None  # (last feed, timeout) in plant us
+        fed_w = -1  # the board's tick of that feed
 
-        def read(n: int) -> bytes:
+        def unwrap(w: int) -> int:
             assert power is not None
-            return _read(power.rx, n, self.stall_timeout_s, power.proc, console)
+            return t_ref + _diff(w, (t_ref - power.boot.t0_us) & MASK)
+
+        def off(at: int, back: int, why: str) -> _Power | None:
+            nonlocal power, wdt, act
+            assert power is not None
+            power.boot.ended = why
+            at = max(at, self.plant.t_us)
+            if why == "watchdog":
+                resets.append((at, why))
+            power = self._off(power, act, at, back, trace, heap, console, end_us, why)
+            act = (0, 0)
+            wdt = None
+            if power is not None:
+                boots.append(power.boot)
+            return power
 
         try:
             while True:
-                head = read(SYNC.size)
-                tag, t_wake, duty, led, n_req = SYNC.unpack(head)
-                if tag != 0x53:
-                    raise RigError(f"firmware link out of step (tag {tag:#x})")
-                now = self.plant.t_us
+                if power.hung:  # it will never sync again: the watchdog, or nothing
+                    deadline = end_us if wdt is None else min(sum(wdt), end_us)
+                    self._apply(act, deadline, trace)
+                    if wdt is None or deadline >= end_us:
+                        break
+                    if off(deadline, deadline + round(self.reset_boot_s * 1e6),
+                           "watchdog") is None:
+                        break
+                    t_ref = self.plant.t_us
+                    continue
+                try:
+                    sync = self._read_sync(power, console, wdt is not None)
+                except _Hung:
+                    power.hung = True
+                    continue
+                (tag, w_wake, w_sent, duty, led, clutch, w_fed, wdt_ms, n_act,
+                 n_req) = SYNC.unpack_from(sync)
+                at = SYNC.size
+                acts = [ACT.unpack_from(sync, at + ACT.size * i) for i in range(n_act)]
+                at += ACT.size * n_act
+                t_sent = max(unwrap(w_sent), t_ref)
                 for _ in range(n_req):
-                    op, n = REQ.unpack(read(REQ.size))
+                    op, n = REQ.unpack_from(sync, at)
+                    at += REQ.size
                     peer = self.host_radio if op >= 11 else myo  # GATT server ops: the host
-                    peer.request(now, op, read(n) if n else b"")
-                (n_tx,) = U16.unpack(read(2))
-                tx = read(n_tx) if n_tx else b""
+                    peer.request(t_sent, op, sync[at:at + n])
+                    at += n
+                tx = sync[at + U16.size:]  # the rest: n_tx bytes of USB serial output
                 t0 = power.boot.t0_us  # the firmware's clock counts from its power-on
                 if tx:
-                    tap.feed(tx, now, t0)
+                    if self.keep:
+                        tap.feed(tx, t_sent, t0)
                     self.serial.device_wrote(tx)
                 syncs += 1
-                if now >= end_us:
-                    break
-                t_wake = min(max(t_wake + t0, now), end_us)
-                if self.cuts and self.cuts[0][0] <= t_wake:  # power_cut: off, plant alone, on
-                    power = self._power_cut(power, duty, led, trace, heap, console, end_us)
-                    if power is None:
+                if power.synced:  # the first sync of a boot carries the boot itself
+                    worst = max(worst, t_sent - t_ref)
+                    ms = (t_sent - t_ref) // 1000
+                    work[ms] = work.get(ms, 0) + 1
+                power.synced = True
+                if wdt_ms:
+                    # the last feed in plant time: it moves only when the board fed again,
+                    # so a loop that keeps syncing but stopped feeding still meets it
+                    if wdt is None or w_fed != fed_w:
+                        fed_w = w_fed
+                        wdt = (unwrap(w_fed), wdt_ms * 1000)
+                deadline = sum(wdt) if wdt is not None else None
+                for w_a, d_a, c_a in acts:  # each command at the instant it was given
+                    t_a = min(max(unwrap(w_a), t_ref), t_sent)
+                    if deadline is not None and t_a > deadline:
                         break
-                    boots.append(power.boot)
+                    self._apply(act, t_a, trace)
+                    act = (d_a, c_a)
+                act = (duty, clutch) if deadline is None or t_sent <= deadline else act
+                if self.plant.t_us >= end_us or self.stopping:
+                    break
+                t_wake = unwrap(w_wake)
+                if t_wake < t_sent:
+                    overruns += 1
+                t_wake = min(max(t_wake, t_sent), end_us)
+                if deadline is not None and min(t_sent, t_wake) > deadline:
+                    # the step, or the sleep after it, outlasted the watchdog
+                    self._apply(act, deadline, trace)
+                    if off(deadline, deadline + round(self.reset_boot_s * 1e6),
+                           "watchdog") is None:
+                        break
+                    t_ref = self.plant.t_us
                     continue
-                self.plant.set_duty(duty)
-                self._advance(t_wake)
-                trace.append((t_wake, self.plant.x_mm, self.plant.hand_mm,
-                              self.plant.tension_n, duty, led))
-                events = myo.events_until(t_wake)
+                if self.cuts and self.cuts[0][0] <= t_wake:  # power_cut: off, plant alone, on
+                    at, gap = self.cuts.pop(0)
+                    at = max(at, self.plant.t_us)
+                    self._apply(act, at, trace)
+                    if off(at, at + gap, "power cut") is None:
+                        break
+                    t_ref = self.plant.t_us
+                    continue
+                self._apply(act, t_wake, trace, led)
+                events = myo.events_until(t_wake + LOOKAHEAD_US)
                 server_side = self.host_radio.events_until(t_wake)
                 if server_side:  # both already in time order: merge only when both speak
                     events = list(heapq.merge(events, server_side, key=lambda e: e[0]))
                 conv = self.plant.poll_conversion()
-                if conv is not None:
+                if conv is not None and self.keep:
                     conversions.append((self._last_conversion_us(), t_wake, conv))
                 flags = (1 if conv is not None else 0) | (2 if self.plant.loadcell_silent else 0)
                 enc = self.plant.encoder_counts() - power.boot.encoder0
-                out = [REPLY.pack(0x52, t_wake - t0, enc,
-                                  1 if self.plant.button else 0, flags, conv or 0, len(events))]
+                out = [REPLY.pack(0x52, (t_wake - t0) & MASK, enc,
+                                  1 if self.plant.button else 0, flags, conv or 0,
+                                  min(self.serial.room(), NO_HOST_ROOM),
+                                  self.faults | (self.notify_credit << 3 & 0xF8),
+                                  len(events))]
                 for t_e, code, payload in events:
-                    out.append(EVENT.pack(max(t_e - t0, 0), code, len(payload)))
+                    out.append(EVENT.pack((max(t_e, t0) - t0) & MASK, code, len(payload)))
                     out.append(payload)
                 rx = self.serial.host_wrote(512)
                 out.append(U16.pack(len(rx)))
                 out.append(rx)
                 os.write(power.tx, b"".join(out))
+                t_ref = t_wake
+                if self.faults & F_HANG:
+                    power.hung = True
                 if self.max_speed:
-                    ahead = t_wake / 1e6 / self.max_speed - (time.perf_counter() - wall0)
+                    ahead = t_wake / 1e6 / self.max_speed - (time.perf_counter() - pace0)
                     if ahead > 0:
                         time.sleep(ahead)
+                    elif ahead < -PACE_LAG_S:  # fell behind: go on at the cap from here,
+                        pace0 -= ahead + PACE_LAG_S  # no catch-up burst a host cannot take
         finally:
             if power is not None:
-                _power_off(power, kill=False)
+                _power_off(power, kill=power.hung)
             self.serial.close()
         wall = time.perf_counter() - wall0
         result = RunResult(
@@ -216,7 +348,8 @@ class Rig:
             trace=_structured(trace, TRACE_FIELDS),
             conversions=_structured(conversions, ["t_us", "delivered_us", "counts"]),
             sim_s=self.plant.t_us / 1e6, wall_s=wall, returncode=boots[-1].returncode,
-            syncs=syncs, messages=tap.messages, boots=boots,
+            syncs=syncs, messages=tap.messages, boots=boots, worst_step_us=worst,
+            overruns=overruns, resets=resets, flash=self.flash, work_ms=work,
         )
         stop = result.lines(" STOP ")
         if stop:
@@ -225,51 +358,82 @@ class Rig:
                 result.heap_peak, result.heap_hw = int(m.group(1)), int(m.group(2))
         return result
 
-    def _power_on(self, heap: str, console: list[str], t0_us: int) -> _Power:
+    def _apply(self, act: tuple[int, int], t: int, trace: list, led: int = 0,
+               powered: bool = True) -> None:
+        """Advance the plant to t under the actuators `act` (duty, clutch) and record it:
+        a trace row holds the actuators in force up to its time."""
+        if t <= self.plant.t_us:
+            return
+        self.plant.set_duty(act[0], powered)
+        self.plant.set_clutch(bool(act[1]))
+        self._advance(t)
+        if self.keep:
+            trace.append((self.plant.t_us, self.plant.x_mm, self.plant.hand_mm,
+                          self.plant.tension_n, act[0], led, act[1]))
+
+    def _read_sync(self, power: _Power, console: list[str], armed: bool = False) -> bytes:
+        """One whole sync from the firmware; with the watchdog armed a long silence before
+        it is a hang. The board sends a sync in one write (a few KB at most: one atomic pipe
+        write), so this is one read, rarely more."""
+        buf = b""
+        while True:
+            try:
+                buf += _read_some(power.rx, self.stall_timeout_s, power.proc, console,
+                                  partial=bool(buf))
+            except RigError as e:
+                if armed and not buf and "stopped answering" in str(e):
+                    raise _Hung() from e
+                raise
+            end = _sync_end(buf)
+            if end is not None and len(buf) >= end:
+                if len(buf) > end:  # the board waits for each reply: nothing can follow
+                    raise RigError("firmware link out of step (bytes after a sync)")
+                return buf
+
+    def _power_on(self, heap: str, console: list[str], t0_us: int,
+                  cause: str = "power-on") -> _Power:
         fw_rx, rig_tx = os.pipe()  # rig -> firmware replies
         rig_rx, fw_tx = os.pipe()  # firmware -> rig syncs
         env = dict(os.environ, ORTHO_EMU_RX=str(fw_rx), ORTHO_EMU_TX=str(fw_tx),
-                   ORTHO_PROFILE=self.profile, ORTHO_DEVICE_ID=self.device_id)
+                   ORTHO_PROFILE=self.profile, ORTHO_DEVICE_ID=self.device_id,
+                   ORTHO_RESET_CAUSE=cause, ORTHO_COST_FACTOR=repr(self.cost_factor),
+                   ORTHO_BUTTON="1" if self.plant.button else "0")
         env.pop("MICROPYPATH", None)
         proc = subprocess.Popen(
-            [str(MICROPYTHON), "-X", f"heapsize={heap}", "main.py"],
+            [str(self.micropython), "-X", f"heapsize={heap}", "main.py"],
             cwd=self.flash, env=env, pass_fds=(fw_rx, fw_tx),
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
         )
         os.close(fw_rx)
         os.close(fw_tx)
-        boot = Boot(t0_us, len(console), encoder0=self.plant.encoder_counts())
+        boot = Boot(t0_us, len(console), encoder0=self.plant.encoder_counts(), cause=cause)
         reader = threading.Thread(target=_pump, args=(proc.stdout, console), daemon=True)
         reader.start()
         return _Power(proc, rig_rx, rig_tx, reader, boot)
 
-    def _power_cut(self, power: _Power, duty: int, led: int, trace: list, heap: str,
-                   console: list[str], end_us: int) -> _Power | None:
-        """Power goes at the next cut: the motor runs on its last duty up to the cut, the
-        firmware dies at once (blocked in a sync, so between two control steps), the
-        plant runs unpowered, the armband loses its central, the HX711 converts nothing.
-        Returns the rebooted firmware, or None when the run ends before power is back."""
-        at, off = self.cuts.pop(0)
-        at = max(at, self.plant.t_us)
-        self.plant.set_duty(duty)
-        self._advance(at)
-        trace.append((at, self.plant.x_mm, self.plant.hand_mm, self.plant.tension_n, duty, led))
+    def _off(self, power: _Power, act: tuple[int, int], at: int, back: int, trace: list,
+             heap: str, console: list[str], end_us: int, why: str) -> _Power | None:
+        """The board goes dark at `at` (a power cut, or the watchdog's reset): the firmware
+        dies at once, the pins float to their reset state (motor off, the clutch's coil
+        unpowered: open), the armband loses its central, the HX711 converts nothing; the
+        plant runs on alone. Returns the firmware booted again at `back`, or None when the
+        run ends first."""
+        self._apply(act, at, trace)
         _power_off(power, kill=True)
         assert self.myo is not None
         self.myo.central_lost(at)
-        self.plant.set_duty(0)
-        back = min(at + off, end_us)
+        back = min(back, end_us)
         t = at
         while t < back:
             t = min(t + OFF_STEP_US, back)
-            self._advance(t)
-            trace.append((t, self.plant.x_mm, self.plant.hand_mm, self.plant.tension_n, 0, 0))
+            self._apply((0, 0), t, trace, powered=False)
             self.myo.events_until(t)  # nobody listens
             self.host_radio.events_until(t)
             self.plant.poll_conversion()
         if back >= end_us:
             return None
-        return self._power_on(heap, console, back)
+        return self._power_on(heap, console, back,
+                              "watchdog" if why == "watchdog" else "power-on")
 
     def _last_conversion_us(self) -> int:
         period = self.plant.params.hx_period_us
@@ -290,26 +454,87 @@ class Rig:
 
 class Tap:
     """A probe on the device's serial TX line: decodes the host-link frames it carries
-    (with the firmware's own framing code) so the rig can score what the device said."""
+    (the firmware's framing, core.frames: COBS-delimited, CRC-16/CCITT-FALSE) so the rig
+    can score what the device said. Whole frames at a time, with bytes operations: the
+    same frames, and the same ones dropped, as core.frames.Decoder fed byte by byte
+    (tests/test_rig_tap.py), at a fraction of the cost."""
 
     def __init__(self) -> None:
-        self.decoder = frames.Decoder()
+        self._partial = b""  # after the last delimiter: a frame still arriving
+        self.bad = 0  # frames dropped: CRC, COBS or size (core.frames.Decoder.bad)
         self.telemetry: list[tuple] = []
         self.messages: list[tuple[float, int, bytes]] = []
 
     def feed(self, data: bytes, now: int, t0: int = 0) -> None:
-        d = self.decoder
-        for b in data:
-            n = d.feed(b)
-            if n < 2:
+        pieces = (self._partial + data if self._partial else data).split(b"\x00")
+        # what never ends cannot be kept whole: one byte past the limit marks it too long
+        self._partial = pieces.pop()[:_WIRE_MAX + 1]
+        for wire in pieces:
+            if not wire:
+                continue  # idle delimiters between frames
+            body = unframe(wire)
+            if body is None:
+                self.bad += 1
                 continue
-            typ = d.body[1]
-            payload = bytes(d.body[2:n])
+            if len(body) < 2:
+                continue
+            typ = body[1]
+            payload = body[2:]
             if typ == link.TELEMETRY:
                 rec = telemetry.unpack(payload)
                 self.telemetry.append((now - ((now - t0 - rec[0]) & MASK),) + rec[1:] + (now,))
             else:
                 self.messages.append((now, typ, payload))
+
+
+_WIRE_MAX = frames.MAX_WIRE + 1  # what core.frames.Decoder holds between delimiters
+
+
+def unframe(wire: bytes) -> bytes | None:
+    """The body of one frame's wire bytes (COBS, without the 0x00 delimiter), or None
+    where core.frames.Decoder drops it: too long, bad COBS, empty, oversize, bad CRC."""
+    n = len(wire)
+    if n > _WIRE_MAX:
+        return None
+    # with codes below 0xFF (every frame up to MAX_BODY) COBS decodes in place: each code
+    # byte after the first stands for the zero at its own position
+    out = bytearray(wire[1:])
+    r = wire[0] if n else 0
+    while r < n:
+        code = wire[r]
+        if code == 0xFF or code == 0:
+            return _unframe_long(wire)
+        out[r - 1] = 0
+        r += code
+    if r > n or (n and wire[0] == 0xFF):
+        return _unframe_long(wire)
+    return _checked(out)
+
+
+def _unframe_long(wire: bytes) -> bytes | None:
+    """COBS decoding block by block (codes of 0xFF carry no zero)."""
+    n = len(wire)
+    out = bytearray()
+    r = 0
+    while r < n:
+        code = wire[r]
+        end = r + code
+        if code == 0 or end > n:
+            return None
+        out += wire[r + 1:end]
+        r = end
+        if r < n and code < 0xFF:
+            out.append(0)
+    return _checked(out)
+
+
+def _checked(out: bytearray) -> bytes | None:
+    m = len(out) - 2
+    if m < 1 or m > frames.MAX_BODY:
+        return None
+    if binascii.crc_hqx(out[:m], 0xFFFF) != out[m] | out[m + 1] << 8:
+        return None
+    return bytes(out[:m])
 
 
 @dataclass
@@ -320,6 +545,17 @@ class _Power:
     tx: int
     reader: threading.Thread
     boot: Boot
+    hung: bool = False  # stopped syncing for good (a hang): only a reset ends it
+    synced: bool = False  # it has synced once: boot is over, control steps follow
+
+
+class _Hung(Exception):
+    pass
+
+
+def _diff(a: int, b: int) -> int:
+    """core.ticks.diff: a - b on the board's 2**30 tick circle."""
+    return ((a - b + 0x20000000) & MASK) - 0x20000000
 
 
 def _power_off(p: _Power, kill: bool) -> None:
@@ -348,19 +584,38 @@ def _pump(stream, sink: list[str]) -> None:
         sink.append(raw.decode(errors="replace").rstrip("\n"))
 
 
-def _read(fd: int, n: int, timeout: float, proc: subprocess.Popen, console: list[str]):
-    buf = b""
-    while len(buf) < n:
-        ready, _, _ = select.select([fd], [], [], timeout)
-        if not ready:
-            proc.kill()
-            raise RigError("firmware stopped answering; console tail:\n" + "\n".join(console[-20:]))
-        chunk = os.read(fd, n - len(buf))
-        if not chunk:
-            if buf:
-                raise RigError("firmware link closed mid-message")
-            time.sleep(0.05)
-            raise RigError(f"firmware exited (rc={proc.poll()}); console tail:\n"
-                           + "\n".join(console[-20:]))
-        buf += chunk
-    return buf
+def _sync_end(buf: bytes) -> int | None:
+    """The length of the sync at the start of buf (firmware/boards/emu.py _sync: head,
+    actuator changes, radio requests, u16 n_tx, serial bytes), None while its fields
+    are not all in yet."""
+    if len(buf) < SYNC.size:
+        return None
+    if buf[0] != 0x53:
+        raise RigError(f"firmware link out of step (tag {buf[0]:#x})")
+    n_act = buf[SYNC.size - 3]
+    (n_req,) = U16.unpack_from(buf, SYNC.size - 2)
+    at = SYNC.size + ACT.size * n_act
+    for _ in range(n_req):
+        if len(buf) < at + REQ.size:
+            return None
+        at += REQ.size + U16.unpack_from(buf, at + 1)[0]
+    if len(buf) < at + U16.size:
+        return None
+    return at + U16.size + U16.unpack_from(buf, at)[0]
+
+
+def _read_some(fd: int, timeout: float, proc: subprocess.Popen, console: list[str],
+               partial: bool) -> bytes:
+    """What the firmware has written (at least one byte); partial: a sync is under way."""
+    ready, _, _ = select.select([fd], [], [], timeout)
+    if not ready:
+        proc.kill()
+        raise RigError("firmware stopped answering; console tail:\n" + "\n".join(console[-20:]))
+    chunk = os.read(fd, 1 << 16)
+    if not chunk:
+        if partial:
+            raise RigError("firmware link closed mid-message")
+        time.sleep(0.05)
+        raise RigError(f"firmware exited (rc={proc.poll()}); console tail:\n"
+                       + "\n".join(console[-20:]))
+    return chunk

@@ -34,6 +34,7 @@ import numpy as np
 
 from host import cli, training
 from host import evaluate as ev
+from host import package as hpackage
 from host import session as se
 from host import thresholds as th
 from host.firmware import use_firmware
@@ -81,7 +82,7 @@ def bench_case(path: Path, profile: str, seed: int) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as d:
         t1 = time.perf_counter()
         pkg = export_forest(tr.model, Path(d) / "pkg", model_id="bench", profile=profile,
-                            extra_manifest=cli._trained_extra(s.rec.emg_mode, tr, {}))
+                            extra_manifest=hpackage.trained_extra(s.rec.emg_mode, tr, {}))
         t["export_s"] = time.perf_counter() - t1
         backend = pkg.backend
     model, cv, choice = tr.model, tr.cv, tr.choice

@@ -7,8 +7,12 @@ Exit codes (stable, for scripts):
     2  command-line usage error
     3  malformed input file (the message names file and line)
     4  input refused: well formed but unusable (single class, too few cycles, EMG mode
-       mismatch, limits above the board profile, ...)
+       mismatch, limits above the board profile, ...), or the device refused (no or
+       wrong key file, not in a state to do it)
     5  output not written: it exists (use --force) or cannot be written
+    6  device unreachable: no such port, no answer, unplugged or lost mid-way, no BLE
+       adapter or armband
+  130  interrupted (Ctrl-C) or stopped; the device is back in its previous mode
 
 On any non-zero exit nothing is written: every output is assembled in a temporary
 location beside its destination and moved into place only when complete.
@@ -38,9 +42,13 @@ from host import session as se
 from host.datasets import RecordingError
 from host.evaluate import Refused
 from host.firmware import use_firmware
+from host.package import (
+    manifest_extra,  # noqa: F401  (cli.manifest_extra: its API)
+    trained_extra,
+)
 
 use_firmware()
-from core import config, featspec, intent, profiles  # noqa: E402
+from core import featspec, intent, profiles  # noqa: E402
 
 EXIT_OK = 0
 EXIT_INTERNAL = 1
@@ -48,6 +56,8 @@ EXIT_USAGE = 2
 EXIT_INPUT = 3
 EXIT_REFUSED = 4
 EXIT_OUTPUT = 5
+EXIT_DEVICE = 6
+EXIT_INTERRUPTED = 130
 
 EXIT_CODES = __doc__.split("Exit codes (stable, for scripts):")[1].split("On any")[0]
 
@@ -243,41 +253,6 @@ def _frames(sessions: Sequence[se.Session], scheme: str) -> list[ev.SessionFrame
     return [ev.session_frames(s, scheme) for s in sessions]
 
 
-def manifest_extra(emg_mode: int, l_open: int, l_close: int,
-                   training: dict[str, Any] | None = None, *,
-                   spec: dict[str, Any] | None = None, reference: list | None = None,
-                   donning: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Feature spec, control parameters and provenance the package carries to the device:
-    the features the model was trained on (``spec``; default the paper's for the mode),
-    the training donning's calibration figures and how the device calibrates against
-    them (``core.donning``)."""
-    sp = dict(spec) if spec is not None else ev.default_spec(emg_mode)
-    if sp.get("emg_mode") != emg_mode:
-        raise Refused(f"feature spec for EMG mode {sp.get('emg_mode')}, training data is "
-                      f"mode {emg_mode:#04x}")
-    extra: dict[str, Any] = {
-        "features": sp,
-        "l_open": int(l_open), "l_close": int(l_close),
-        "median_window_s": config.DEFAULTS["median_window_s"],
-    }
-    if reference is not None:
-        extra["donning_reference"] = [None if r is None else [int(v) for v in r]
-                                      for r in reference]
-        extra["donning"] = dict(donning or {"gains": "channel", "rotate": True})
-    if training is not None:
-        extra["training"] = training
-    return extra
-
-
-def _trained_extra(emg_mode: int, tr: Any, training: dict[str, Any] | None = None
-                   ) -> dict[str, Any]:
-    """manifest_extra for a host.training result."""
-    extra = manifest_extra(emg_mode, tr.l_open, tr.l_close, training, spec=tr.spec,
-                           reference=tr.reference, donning=tr.donning or None)
-    extra["median_window_s"] = float(tr.median_window_s)
-    return extra
-
-
 def _model_id(sessions: Sequence[se.Session], tr: Any) -> str:
     h = hashlib.sha256()
     for s in tr.streams:
@@ -408,7 +383,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         try:
             pkg = export_forest(tr.model, tmp / "package", model_id=rep["model_id"],
                                 profile=args.profile, train_data=(X, y),
-                                extra_manifest=_trained_extra(
+                                extra_manifest=trained_extra(
                                 sessions[0].rec.emg_mode, tr, {
                                     "sessions": [s["name"] for s in rep["sessions"]],
                                     "profile": rep["profile"], "seed": rep["seed"],
@@ -482,8 +457,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         say(f"donning calibration from {args.calibration}: shift {cmap.shift}, gains "
             f"{list(cmap.gains)} (1/256)")
     for name, r in zip(names, results, strict=True):
-        say(f"{name}: {_line(r.metrics)} "
+        m = r.metrics
+        say(f"{name}: {_line(m)} "
             f"(L_O={r.l_open / 1000:.2f} L_C={r.l_close / 1000:.2f}, {r.frames.scheme})")
+        (cc, co), (oc, oo) = m["confusion"]
+        say(f"  confusion (frames, label -> command): close->close {cc}, close->open {co}, "
+            f"open->close {oc}, open->open {oo}")
         j = r.to_json()
         j["name"] = name
         out_json.append(j)
@@ -553,9 +532,13 @@ def cmd_report(args: argparse.Namespace) -> int:
                             l_open=int(tr["l_open"]), l_close=int(tr["l_close"]),
                             title=f"{name} (subject {j.get('subject')}, model "
                                   f"{j.get('model_id')}, {j.get('labelling')})")
+            conf = f"{name}-confusion.png"
+            rp.confusion_figure(tmp / conf, j["metrics"]["confusion"],
+                                title=f"{name}: frames by label and command")
             lines += [f"## {name}", "", f"model {j.get('model_id')}, L_O={j['l_open']:.2f}, "
                       f"L_C={j['l_close']:.2f}, labelling {j.get('labelling')}", "",
-                      rp.metrics_markdown(j["metrics"]), f"![{name}]({png})", ""]
+                      rp.metrics_markdown(j["metrics"]), f"![{name}]({png})",
+                      f"![{name} confusion]({conf})", ""]
         (tmp / "table2.md").write_text(rp.table2([j for j, _ in loaded]))
         (tmp / "table2.csv").write_text(rp.table2_csv([j for j, _ in loaded]))
         (tmp / "report.md").write_text("\n".join(lines))
@@ -613,14 +596,21 @@ def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="orthosis", formatter_class=fmt,
         description="Host training workbench for the EMG hand orthosis: import sessions, "
-                    "train a model with thresholds, evaluate it, report figures and tables.",
+                    "train a model with thresholds, evaluate it, report figures and tables; "
+                    "record, deploy and run a whole session with a device (`clinic`).",
         epilog="exit codes:" + EXIT_CODES)
+    ap.add_argument("--version", action="version", version=f"%(prog)s {version()}")
     ap.add_argument("-q", "--quiet", action="store_true",
                     help="no progress bars, no cue display")
+    # the global options again on every subcommand (`orthosis train -q ...`); SUPPRESS: one
+    # given before the subcommand is not reset by the subcommand's default
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
+                        help="no progress bars, no cue display")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser(
-        "import", formatter_class=fmt, epilog="exit codes:" + EXIT_CODES,
+        "import", formatter_class=fmt, epilog="exit codes:" + EXIT_CODES, parents=[common],
         help="read and validate recordings; write them in the session format",
         description="Read recordings in any supported format (myo-readings session folders "
                     "or gesture files, a folder of such folders, ROAM-EMG/ChatEMG CSV, the "
@@ -639,7 +629,7 @@ def parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_import)
 
     p = sub.add_parser(
-        "train", formatter_class=fmt, epilog="exit codes:" + EXIT_CODES,
+        "train", formatter_class=fmt, epilog="exit codes:" + EXIT_CODES, parents=[common],
         help="label, train, choose thresholds, write model package and training report",
         description="Label the session(s) (Table I or plain), choose L_O and L_C by "
                     "cross-validation over the open/close cycles (unless given), fit a "
@@ -674,7 +664,7 @@ def parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser(
-        "evaluate", formatter_class=fmt, epilog="exit codes:" + EXIT_CODES,
+        "evaluate", formatter_class=fmt, epilog="exit codes:" + EXIT_CODES, parents=[common],
         help="run a trained model over other sessions and report the metrics",
         description="Run the model package (the generated model.py under the firmware's "
                     "own feature, filter and threshold code) over each session and print "
@@ -697,7 +687,7 @@ def parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser(
-        "report", formatter_class=fmt, epilog="exit codes:" + EXIT_CODES,
+        "report", formatter_class=fmt, epilog="exit codes:" + EXIT_CODES, parents=[common],
         help="figures and a Table II for one or many evaluations",
         description="Read evaluation folders written by `orthosis evaluate --out` (or "
                     "folders holding them) and write OUT/report.md, one PNG per session "
@@ -709,7 +699,7 @@ def parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser(
-        "example", formatter_class=fmt, epilog="exit codes:" + EXIT_CODES,
+        "example", formatter_class=fmt, epilog="exit codes:" + EXIT_CODES, parents=[common],
         help="write a synthetic protocol session (real EMG, simulated device) to try things",
         description="Build a session shaped like the paper's training protocol with the "
                     "device (relax/open/close x extended/retracting/retracted/extending, "
@@ -723,19 +713,58 @@ def parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_example)
 
     from host import cli_device
-    cli_device.add_commands(sub, fmt, "exit codes:" + EXIT_CODES)
+    cli_device.add_commands(sub, fmt, "exit codes:" + EXIT_CODES, common)
     return ap
 
 
+def version() -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version("orthosis")
+    except metadata.PackageNotFoundError:  # run from a source tree that was not installed
+        return "0+unknown"
+
+
+INPUT_ARGS = ("sources", "sessions", "model", "evaluations", "source", "session", "train",
+              "test", "package")
+
+
+def _refuse_output_over_input(args: argparse.Namespace) -> None:
+    """--out that is an input, or a folder holding one, would be replaced by the output
+    (with --force, deleted): refused before anything is read."""
+    out = getattr(args, "out", None)
+    if out is None:
+        return
+    out = Path(out).resolve()
+    for name in INPUT_ARGS:
+        value = getattr(args, name, None)
+        for src in value if isinstance(value, list) else [value]:
+            if not isinstance(src, Path):
+                continue
+            src = src.resolve()
+            if src == out or out in src.parents:
+                raise OutputError(f"--out {args.out} {'is' if src == out else 'holds'} the "
+                                  f"input {src}: choose another output folder")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    from host.devlink import LinkError
+    from host.devlink import LinkError, Unreachable
+    from host.devlink import Refused as DeviceRefused
+    from host.flash import FlashError
+    from host.package import PackageError
+    from host.protocol import Stopped
+
     ap = parser()
     try:
         args = ap.parse_args(argv)
-    except SystemExit as e:  # --help (0) or a usage error (2)
+    except SystemExit as e:  # --help, --version (0) or a usage error (2)
         return int(e.code or 0)
+    if not hasattr(args, "quiet"):
+        args.quiet = False
     func: Callable[[argparse.Namespace], int] = args.func
     try:
+        _refuse_output_over_input(args)
         return func(args)
     except RecordingError as e:
         _err(str(e))
@@ -749,12 +778,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (OutputError, FileExistsError, PermissionError) as e:
         _err(str(e))
         return EXIT_OUTPUT
-    except (LinkError, TimeoutError) as e:  # the device refused, or did not answer
+    except (Unreachable, TimeoutError) as e:  # no device, or it went away
+        _err(f"device: {e}; nothing written")
+        return EXIT_DEVICE
+    except DeviceRefused as e:
+        hint = {3: " (wrong key file? give the clinic's --key-file, or `orthosis "
+                   "provision` a new device)", 7: " (run `orthosis provision` first)",
+                6: " (check `orthosis status`: a fault, or no model for EMG control)"}
+        _err(f"device: {e}{hint.get(e.reason, '')}; nothing written")
+        return EXIT_REFUSED
+    except LinkError as e:  # the device cannot do it: the message says what would
         _err(f"device: {e}")
         return EXIT_REFUSED
-    except KeyboardInterrupt:
+    except (FlashError, PackageError) as e:  # an unsafe or unsigned package, an install cut
+        _err(str(e))
+        return EXIT_REFUSED
+    except (KeyboardInterrupt, Stopped):
         _err("interrupted; nothing written")
-        return 130
+        return EXIT_INTERRUPTED
     except Exception:
         traceback.print_exc()
         _err("internal error (the traceback above); nothing written")

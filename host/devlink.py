@@ -13,7 +13,8 @@ import queue
 import struct
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -21,17 +22,24 @@ from typing import Protocol
 from host.firmware import use_firmware
 
 use_firmware()
-from core import auth, faults, frames, link, telemetry  # noqa: E402
+from core import auth, config, faults, frames, link, telemetry  # noqa: E402
 
-MODES = {"emg": 0, "button": 1, "host": 2}
+MODES = {"emg": 0, "button": 1, "host": 2, "monitor": 3}
+MODE_NAMES = {v: k for k, v in MODES.items()} | {4: "maintenance"}
 REASONS = {link.R_VERSION: "protocol version", link.R_MALFORMED: "malformed",
            link.R_UNAUTH: "not authenticated", link.R_REPLAY: "replayed",
            link.R_UNKNOWN: "unknown message", link.R_DENIED: "refused in this state",
-           link.R_NOKEY: "device not provisioned"}
+           link.R_NOKEY: "device not provisioned",
+           link.R_RANGE: "a value outside the configuration schema"}
 
 
 class LinkError(RuntimeError):
     pass
+
+
+class Unreachable(LinkError):
+    """No device answers: no such port, the port went away (unplugged, powered off), no
+    BLE adapter or no such device in range, or no reply in time."""
 
 
 class Refused(LinkError):
@@ -53,7 +61,12 @@ class SerialTransport:
     def __init__(self, port: str, baudrate: int = 115200, timeout: float = 0.02):
         import serial  # pyserial
 
-        self._s = serial.Serial(port, baudrate=baudrate, timeout=timeout)
+        try:
+            self._s = serial.Serial(port, baudrate=baudrate, timeout=timeout)
+        except (serial.SerialException, OSError, ValueError) as e:
+            why = getattr(e, "strerror", None) or str(e).split(":")[-1].strip() or str(e)
+            raise Unreachable(f"cannot open {port}: {why} (is the orthosis plugged in and "
+                              "switched on? check the --port name)") from None
 
     def write(self, data: bytes) -> None:
         self._s.write(data)
@@ -84,9 +97,15 @@ class BleTransport:
         self._thread = threading.Thread(target=self._loop.run_forever, daemon=True)
         self._thread.start()
         self._inbox: queue.Queue[bytes] = queue.Queue()
-        self._client = BleakClient(address, timeout=timeout, pair=True, backend=backend)
-        self._run(self._client.connect())
-        self._run(self._client.start_notify(self._tx_uuid, self._on_notify))
+        try:
+            self._client = BleakClient(address, timeout=timeout, pair=True, backend=backend)
+            self._run(self._client.connect())
+            self._run(self._client.start_notify(self._tx_uuid, self._on_notify))
+        except Exception as e:  # bleak: no adapter (BlueZ), not found, pairing refused
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            raise Unreachable(f"cannot connect to {address} over BLE: "
+                              f"{str(e).strip() or type(e).__name__} (is Bluetooth on, the "
+                              "orthosis switched on, in range and bonded?)") from None
 
     def _run(self, coro):  # type: ignore[no-untyped-def]
         import asyncio
@@ -154,7 +173,7 @@ class DeviceLink:
         self._stop = threading.Event()
         self._reader = threading.Thread(target=self._read_loop, daemon=True)
         self._reader.start()
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # one request at a time, counters sent in order
 
     def __enter__(self) -> DeviceLink:
         return self
@@ -214,25 +233,44 @@ class DeviceLink:
         self.counter += 1
         return link.body(typ, link.sign(self._hmac, self.info.nonce, typ, self.counter, inner))
 
+    def authed(self, typ: int, inner: bytes = b"",
+               expect: tuple[int, ...] = (link.ACK,)) -> tuple[int, bytes]:
+        """Sign and send under one lock: two threads (a lease beside a protocol) cannot
+        send their counters out of order, which the device would refuse as replays."""
+        with self._lock:
+            return self.request(self.signed(typ, inner), expect)
+
     def request(self, body: bytes, expect: tuple[int, ...]) -> tuple[int, bytes]:
         typ = body[1]
         with self._lock:
             while not self._replies.empty():
                 self._replies.get_nowait()
-            self.send_raw(body)
+            self._check_alive()
+            try:
+                self.send_raw(body)
+            except OSError as e:
+                self.error = e
+                self._check_alive()
             deadline = time.monotonic() + self.timeout
             while True:
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    raise LinkError(f"no answer to message {typ:#04x} in {self.timeout} s")
-                try:
-                    rtyp, payload = self._replies.get(timeout=left)
+                    raise Unreachable(f"the device did not answer in {self.timeout:g} s (is "
+                                      "it switched on? check the cable or the radio)")
+                try:  # short waits: a port that goes away is noticed at once
+                    rtyp, payload = self._replies.get(timeout=min(left, 0.1))
                 except queue.Empty:
+                    self._check_alive()
                     continue
                 if rtyp == link.NAK and payload[:1] == bytes((typ,)):
                     raise Refused(typ, payload[1])
                 if rtyp in expect and (rtyp != link.ACK or payload[:1] == bytes((typ,))):
                     return rtyp, payload
+
+    def _check_alive(self) -> None:
+        if self.error is not None:
+            raise Unreachable(f"the device went away ({self.error}): check the cable or "
+                              "the power, then connect again")
 
     # the device's operations -------------------------------------------------------------------
 
@@ -263,7 +301,10 @@ class DeviceLink:
             time.sleep(0.05)
 
     def set_mode(self, mode: str) -> None:
-        self.request(self.signed(link.MODE, bytes((MODES[mode],))), (link.ACK,))
+        self.authed(link.MODE, bytes((MODES[mode],)))
+
+    def mode(self) -> str:
+        return MODE_NAMES.get(self.hello().mode, "?")
 
     def tendon(self, fraction: float, at_tick: int | None = None) -> None:
         """Tendon target as a share of the stroke (host mode), now or at a device tick."""
@@ -271,7 +312,34 @@ class DeviceLink:
         inner = struct.pack("<H", permille)
         if at_tick is not None:
             inner += struct.pack("<I", at_tick & 0x3FFFFFFF)
-        self.request(self.signed(link.TENDON, inner), (link.ACK,))
+        self.authed(link.TENDON, inner)
+
+    def keepalive(self) -> None:
+        """Renew the lease on a host-commanded target (the device drops it after
+        host_lease_ms without an authenticated message)."""
+        self.authed(link.KEEPALIVE)
+
+    @contextmanager
+    def lease(self, every_s: float = 0.5) -> Iterator[None]:
+        """Hold the host-commanded target while inside: KEEPALIVE every every_s from a
+        thread of its own. If the host dies, so does the lease, and the device lets go."""
+        stop = threading.Event()
+
+        def beat() -> None:
+            while not stop.wait(every_s):
+                try:
+                    self.keepalive()
+                except Exception as e:  # refused, or the port is gone: the lease lapses
+                    self.error = e
+                    return
+
+        worker = threading.Thread(target=beat, daemon=True)
+        worker.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            worker.join(timeout=every_s + self.timeout)
 
     def config_get(self, key: str) -> object:
         import json
@@ -280,10 +348,14 @@ class DeviceLink:
         return json.loads(payload)[key]
 
     def config_set(self, **changes: object) -> None:
+        """Checked against the device's own schema first: a bad value is a ValueError
+        naming the key, and nothing is sent."""
         import json
 
-        inner = json.dumps(changes).encode()
-        self.request(self.signed(link.CONFIG_SET, inner), (link.ACK,))
+        err = config.merge(dict(config.DEFAULTS), changes)
+        if err:
+            raise ValueError(f"config: {err}")
+        self.authed(link.CONFIG_SET, json.dumps(changes).encode())
 
     def model_info(self) -> dict:
         import json
@@ -291,11 +363,13 @@ class DeviceLink:
         _, payload = self.request(link.body(link.MODEL_INFO), (link.MODEL,))
         return json.loads(payload)
 
-    def fetch_log(self) -> str:
+    def fetch_log(self, security: bool = False) -> str:
+        """The device's event log, or with `security` its security log."""
         out = bytearray()
         while True:
-            _, payload = self.request(link.body(link.LOG_FETCH, struct.pack("<I", len(out))),
-                                      (link.LOG_CHUNK,))
+            which = b"\x01" if security else b""
+            _, payload = self.request(link.body(link.LOG_FETCH, struct.pack("<I", len(out))
+                                                + which), (link.LOG_CHUNK,))
             _offset, total = struct.unpack_from("<II", payload)
             out.extend(payload[8:])
             if len(payload) == 8 or len(out) >= total:

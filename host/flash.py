@@ -14,7 +14,7 @@ leaves the previous package current.
 
     python -m host.flash [--profile esp32s3] [--flash build/flash] [--package DIR]
     python -m host.flash --port /dev/ttyACM0        # a real board, over mpremote
-    python -m host.flash run [--flash build/flash] [--seconds 20]   # boot it in the rig
+    python -m hil.run [--flash build/flash] [--seconds 20]   # boot it in the emulator
 """
 
 from __future__ import annotations
@@ -22,19 +22,23 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
 import shutil
 import subprocess
 import sys
 import tempfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
+from codegen import unixport
 from codegen.measure import unix_march
 from codegen.mpy import compile_mpy, find_tool, is_native
 from host.firmware import use_firmware
 
 use_firmware()
-from core import modelpkg  # noqa: E402
+from core import auth, link, modelpkg  # noqa: E402
+from host import package as hpackage  # noqa: E402
 
 FIRMWARE = Path(__file__).resolve().parent.parent / "firmware"
 BOARDS = ("esp32s3", "emu")
@@ -49,20 +53,30 @@ def native_arch(board: str) -> str:
     return unix_march() or ""  # read from the unix port itself; "": it has no native emitter
 
 
-def build_image(board: str, out: Path, march: str | None = None) -> Path:
-    """Compile firmware/ for `board` into `out` (emptied first). Returns `out`.
+def build_image(board: str, out: Path, march: str | None = None,
+                frozen: bool | None = None) -> Path:
+    """The filesystem part of the firmware for `board`, into `out` (emptied first). Returns
+    `out`.
 
-    Without line-number tables (mpy-cross -X no-source-lines): about 2 KB less heap for
-    the whole app, which the esp32 profile's 96 KiB needs. A traceback still names the
+    frozen: the board's MicroPython has the firmware frozen in (firmware/manifest.py), so
+    the image is main.py alone. Default: the emulator's interpreter says
+    (codegen.unixport); a stock esp32 MicroPython on a real board has nothing frozen.
+    Otherwise every module is compiled here without line-number tables (mpy-cross -X
+    no-source-lines): about 2 KB less heap for the whole app. A traceback still names the
     file and the function of every frame (only the line reads 1), and the firmware never
     prints one while running: the loop logs repr(e) and carries on."""
     if board not in BOARDS:
         raise ValueError(f"unknown board {board!r}; choose one of {', '.join(BOARDS)}")
-    if march is None:  # native/viper code must target the CPU that will run it
-        march = native_arch(board)
+    if frozen is None:
+        frozen = board == "emu" and unixport.select().frozen
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
+    shutil.copy2(FIRMWARE / "main.py", out / "main.py")
+    if frozen:
+        return out
+    if march is None:  # native/viper code must target the CPU that will run it
+        march = native_arch(board)
     for pkg in ("core", "drivers"):
         for src in sorted((FIRMWARE / pkg).glob("*.py")):
             if not march and is_native(src.read_bytes()):
@@ -71,7 +85,6 @@ def build_image(board: str, out: Path, march: str | None = None) -> Path:
     _compile(FIRMWARE / "boards" / f"{board}.py", out / "board.mpy", march)
     if board == "emu":  # the unix port has no radio: the emulator's bluetooth module
         _compile(EMU_BLUETOOTH, out / "bluetooth.mpy", march)
-    shutil.copy2(FIRMWARE / "main.py", out / "main.py")
     return out
 
 
@@ -81,10 +94,13 @@ def _compile(src: Path, dst: Path, march: str) -> None:
 
 def install_emulated(
     image: Path, flash: Path, package: Path | None = None, config: dict | None = None,
-    *, verify: bool = True,
+    *, verify: bool = True, key: bytes | None = None,
 ) -> Path:
     """Copy an image (and a model package, and config.json) into an emulated flash.
 
+    `key`: the device secret, as the clinic's provisioning leaves it (secret.bin). A package
+    needs one (it is signed with it): without `key`, the flash's own secret, or a new one
+    as if the device had been provisioned at the factory (emulated_key reads it back).
     The package goes in atomically and only if it verifies (install_package_emulated);
     verify=False plants it as it is instead (plant_package), for tests that need a corrupt
     package on the flash to see the firmware refuse it."""
@@ -96,6 +112,10 @@ def install_emulated(
             shutil.copytree(item, dst)
         else:
             shutil.copy2(item, dst)
+    if key is None and package is not None:
+        key = emulated_key(flash, create=True)
+    if key is not None:
+        (flash / link.SECRET_FILE).write_bytes(key)
     if package is not None:
         if verify:
             install_package_emulated(flash, package)
@@ -104,6 +124,20 @@ def install_emulated(
     if config is not None:
         (flash / "config.json").write_text(json.dumps(config, indent=1, sort_keys=True))
     return flash
+
+
+def emulated_key(flash: Path, create: bool = False) -> bytes:
+    """The emulated device's secret (what the clinic's key file holds for a real one)."""
+    path = Path(flash) / link.SECRET_FILE
+    if path.is_file():
+        return path.read_bytes()
+    if not create:
+        raise FlashError(f"{flash}: the device has no key: provision it first "
+                         "(`orthosis provision`, in maintenance mode)")
+    key = os.urandom(32)
+    Path(flash).mkdir(parents=True, exist_ok=True)
+    path.write_bytes(key)
+    return key
 
 
 def flash_bytes(flash: Path) -> int:
@@ -115,41 +149,65 @@ class FlashError(RuntimeError):
 
 
 def package_files(package: Path) -> list[str]:
-    """What a package puts on the device: the files its manifest lists, then the manifest."""
+    """What a package puts on the device: the files its manifest lists (plain names, never
+    a path out of the package folder), the manifest and, once signed, its signature."""
     try:
-        manifest = json.loads((Path(package) / "manifest.json").read_text())
-        files = list(manifest["files"])
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise FlashError(f"{package}: not a model package ({e})") from e
+        manifest, files = hpackage.listed_files(package)
+    except hpackage.PackageError as e:
+        raise FlashError(f"package not installed, the previous one stays: {e}") from None
     if manifest.get("format") != modelpkg.FORMAT:
         raise FlashError(f"{package}: package format {manifest.get('format')!r}, this "
                          f"firmware reads {modelpkg.FORMAT}")
-    return [*files, "manifest.json"]
+    sig = [modelpkg.SIGNATURE] if (Path(package) / modelpkg.SIGNATURE).is_file() else []
+    return [*files, modelpkg.MANIFEST, *sig]
+
+
+@contextmanager
+def signed(package: Path, key: bytes) -> Iterator[Path]:
+    """`package` as the device will take it: as it is if signed with `key` already, else a
+    signed copy (the training output is left unsigned)."""
+    if hpackage.is_signed_by(package, key):
+        yield Path(package)
+        return
+    package_files(package)  # refuse a bad file list before copying anything
+    with tempfile.TemporaryDirectory() as tmp:
+        yield hpackage.signed_copy(package, key, Path(tmp) / "package")
 
 
 def install_package_emulated(flash: Path, package: Path,
-                             copy: Callable[[Path, Path], object] = shutil.copyfile) -> dict:
+                             copy: Callable[[Path, Path], object] = shutil.copyfile,
+                             key: bytes | None = None) -> dict:
     """Stage `package` in flash/package.new, verify it there, make it current. Returns the
-    manifest. `copy` is the file copy (a test cuts it half way to play a power loss)."""
+    manifest. `copy` is the file copy (a test cuts it half way to play a power loss);
+    `key` the device key (default: the emulated device's own, emulated_key)."""
     root = str(flash)
-    modelpkg.recover(root)
-    staging = Path(flash) / modelpkg.STAGING_DIR
-    shutil.rmtree(staging, ignore_errors=True)
-    staging.mkdir(parents=True)
-    for name in package_files(package):
-        copy(Path(package) / name, staging / name)
-    try:
-        return modelpkg.commit(root)  # reads every file back against the manifest
-    except modelpkg.ModelError as e:
-        raise FlashError(f"package not installed, the previous one stays: {e}") from e
+    key = emulated_key(flash) if key is None else key
+    with signed(package, key) as pkg:
+        names = package_files(pkg)
+        modelpkg.recover(root)
+        staging = Path(flash) / modelpkg.STAGING_DIR
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir(parents=True)
+        for name in names:
+            copy(pkg / name, staging / name)
+        try:  # the firmware's check: signature, file list, sha256s, no rollback
+            return modelpkg.commit(root, auth.Hmac(key))
+        except modelpkg.ModelError as e:
+            raise FlashError(f"package not installed, the previous one stays: {e}") from e
 
 
-def plant_package(flash: Path, package: Path) -> None:
+def plant_package(flash: Path, package: Path, sign: bool = True) -> None:
     """Put a package's files in flash/package as they are, unchecked: a corrupted flash,
-    for tests of the firmware's own refusal. Never the way to install a model."""
+    for tests of the firmware's own refusal. Never the way to install a model. sign: with
+    the emulated device's key first (else as it is: unsigned, or signed by someone else)."""
     dst = Path(flash) / modelpkg.PACKAGE_DIR
     shutil.rmtree(dst, ignore_errors=True)
     dst.mkdir(parents=True)
+    if sign:
+        with signed(package, emulated_key(flash, create=True)) as pkg:
+            for name in package_files(pkg):
+                shutil.copyfile(pkg / name, dst / name)
+        return
     for name in package_files(package):
         shutil.copyfile(Path(package) / name, dst / name)
 
@@ -165,9 +223,9 @@ STAGE_SCRIPT = (
     "modelpkg._rmtree('/' + modelpkg.STAGING_DIR)\n"
     "os.mkdir('/' + modelpkg.STAGING_DIR)\n"
 )
-COMMIT_SCRIPT = (
-    "from core import modelpkg\n"
-    "m = modelpkg.commit('/')\n"
+COMMIT_SCRIPT = (  # the device checks the signature with its own key, never sent
+    "from core import link, modelpkg\n"
+    "m = modelpkg.commit('/', link.Auth('/').hmac)\n"
     "print('COMMITTED', m['model_id'])\n"
 )
 
@@ -188,12 +246,36 @@ def _ok(res: subprocess.CompletedProcess, what: str) -> str:
     return res.stdout
 
 
+def enter_repl(port: str) -> None:
+    """Ask the device for its REPL over the host link. A shipping device has none: it
+    hands the port over only in maintenance mode (powered on with its button held)."""
+    from host.devlink import DeviceLink, LinkError, Refused, SerialTransport
+
+    try:
+        with DeviceLink(SerialTransport(port)) as dev:
+            dev.request(link.body(link.REPL), (link.ACK,))
+    except Refused as e:
+        raise FlashError("the device is not in maintenance mode: switch it off, hold its "
+                         "button while switching it on, and flash again") from e
+    except LinkError as e:
+        raise FlashError(f"no device answers on {port}: {e}") from e
+
+
 def install_device(image: Path, port: str, package: Path | None = None,
-                   config: dict | None = None, run: Runner | None = None) -> None:
+                   config: dict | None = None, run: Runner | None = None,
+                   repl: Callable[[str], None] | None = enter_repl,
+                   key: bytes | None = None) -> None:
     """Install an image and a package on a real board with mpremote, the package atomically:
     copied to :package.new/, every file's sha256 read back from the device's flash and
     compared with the host's, then committed by the device's own modelpkg.commit (which
-    checks the manifest again) and the board reset."""
+    checks the manifest again) and the board reset. The board must be in maintenance
+    mode: `repl` asks it to hand its USB port to the REPL first. `key`: the clinic's key
+    for this device, which signs the package (the device refuses any other)."""
+    if package is not None and key is None:
+        raise FlashError("a package is signed with the device's key: give the clinic's key "
+                         "file (--key-file)")
+    if repl is not None:
+        repl(port)
     run = run or _mpremote_runner(port)
     image = Path(image)
     dirs = [str(p) for p in sorted(image.iterdir()) if p.is_dir()]
@@ -208,30 +290,37 @@ def install_device(image: Path, port: str, package: Path | None = None,
             path.write_text(json.dumps(config, indent=1, sort_keys=True))
             _ok(run(["fs", "cp", str(path), ":config.json"]), "copy of config.json")
     if package is not None:
-        names = package_files(package)
-        _ok(run(["exec", STAGE_SCRIPT]), "staging")
-        staging = f":{modelpkg.STAGING_DIR}/"
-        _ok(run(["fs", "cp", "-f", *[str(Path(package) / n) for n in names], staging]),
-            "copy of the package")
-        for name in names:
-            want = hashlib.sha256((Path(package) / name).read_bytes()).hexdigest()
-            out = _ok(run(["fs", "--no-verbose", "sha256sum", staging + name]),
-                      f"read-back of {name}")
-            got = out.strip().splitlines()[-1].strip() if out.strip() else ""
-            if got != want:
-                raise FlashError(f"{name} reads back as {got or 'nothing'} on the board, not "
-                                 f"{want}: package not committed, the previous one stays")
-        out = _ok(run(["exec", COMMIT_SCRIPT]), "commit")
-        if "COMMITTED" not in out:
-            raise FlashError(f"the board did not commit the package: {out.strip()[-800:]}")
+        assert key is not None
+        with signed(package, key) as pkg:
+            _install_package_device(run, pkg)
     _ok(run(["reset"]), "reset")
+
+
+def _install_package_device(run: Runner, package: Path) -> None:
+    """Stage, copy, read back every sha256, then let the device commit it."""
+    names = package_files(package)
+    _ok(run(["exec", STAGE_SCRIPT]), "staging")
+    staging = f":{modelpkg.STAGING_DIR}/"
+    _ok(run(["fs", "cp", "-f", *[str(Path(package) / n) for n in names], staging]),
+        "copy of the package")
+    for name in names:
+        want = hashlib.sha256((Path(package) / name).read_bytes()).hexdigest()
+        out = _ok(run(["fs", "--no-verbose", "sha256sum", staging + name]),
+                  f"read-back of {name}")
+        got = out.strip().splitlines()[-1].strip() if out.strip() else ""
+        if got != want:
+            raise FlashError(f"{name} reads back as {got or 'nothing'} on the board, not "
+                             f"{want}: package not committed, the previous one stays")
+    out = _ok(run(["exec", COMMIT_SCRIPT]), "commit")
+    if "COMMITTED" not in out:
+        raise FlashError(f"the board did not commit the package: {out.strip()[-800:]}")
 
 
 # --- make flash / make run ----------------------------------------------------------------
 
 def _default_package(build: Path, profile: str, session: str) -> Path:
-    """The last package `make demo` trained (build/demo/package), else one trained the same
-    way for `profile` into build/flash-package."""
+    """The last package `make replay` trained (build/demo/package), else one trained the
+    same way for `profile` into build/flash-package."""
     demo_pkg = build / "demo" / "package"
     if (demo_pkg / "manifest.json").exists():
         made_for = json.loads((demo_pkg / "manifest.json").read_text()).get("profile")
@@ -239,14 +328,14 @@ def _default_package(build: Path, profile: str, session: str) -> Path:
             return demo_pkg
         print(f"flash: {demo_pkg} was built for {made_for!r}, not {profile!r}: training one")
     from codegen.export import export_forest
-    from hil import demo
-    from host import train
+    from host import data, package, train
 
     out = build / "flash-package"
-    split = demo.split_session(demo.DATA / session)
+    split = data.split_session(data.session_folder(session))
     model = train.train_forest(split.train, n_estimators=10, max_depth=8, seed=0)
-    export_forest(model, out, model_id=f"{session}-rf10d8s0", extra_manifest=demo.manifest_extra(),
-                  profile=profile, train_data=(split.train.X, split.train.y),
+    export_forest(model, out, model_id=f"{session}-rf10d8s0",
+                  extra_manifest=package.default_manifest_extra(), profile=profile,
+                  train_data=(split.train.X, split.train.y),
                   verify_X=train.frames(split.test).X)
     return out
 
@@ -260,17 +349,22 @@ def _print_package(pkg: Path) -> None:
 
 
 def _flash(args: argparse.Namespace) -> int:
+    from host import package
+
     build = Path(args.build)
     pkg = Path(args.package) if args.package else _default_package(build, args.profile,
                                                                     args.session)
     _print_package(pkg)
-    from hil import demo
-    from hil.plant import PlantParams
-
-    cfg = demo.device_config(PlantParams(), stroke_mm=20.0)
+    cfg = package.device_config(args.stroke_mm, args.counts_per_n)
     if args.port:
+        from host.devlink import load_key
+
+        key_path = Path(args.key_file)
+        if not key_path.is_file():
+            raise SystemExit(f"flash: {key_path}: no key file: the package is signed with "
+                             "the device's key (`orthosis provision --key-file` made it)")
         image = build_image("esp32s3", build / "image-esp32s3")
-        install_device(image, args.port, pkg, cfg)
+        install_device(image, args.port, pkg, cfg, key=load_key(key_path))
         print(f"installed {image} and {pkg} on {args.port}")
         return 0
     image = build_image("emu", build / "image-emu")
@@ -280,40 +374,26 @@ def _flash(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run(args: argparse.Namespace) -> int:
-    from hil import demo
-    from hil.emg_source import Replay
-    from hil.plant import Plant, PlantParams
-    from hil.rig import Rig
-
-    flash = Path(args.flash)
-    if not (flash / "main.py").exists():
-        raise SystemExit(f"{flash} holds no firmware: `make flash` first")
-    rec = demo.split_session(demo.DATA / args.session).test
-    replay = Replay(rec.emg, rec.rate_hz, rec.emg_mode)
-    rig = Rig(flash, Plant(PlantParams(), seed=0), replay, profile=args.profile)
-    res = rig.run(args.seconds)
-    for line in res.console:
-        print(line)
-    tel = res.telemetry
-    opens = int((tel["command"] == 1).sum()) if len(tel) else 0
-    print(f"run: {res.sim_s:.1f} s of device time in {res.wall_s:.1f} s, {len(tel)} frames, "
-          f"{opens} OPEN; heap peak {res.heap_peak} B")
-    return 0 if res.returncode in (0, None) else 1
-
-
 def main(argv: list[str] | None = None) -> int:
+    from core import config
+
     argv = list(sys.argv[1:] if argv is None else argv)
     ap = argparse.ArgumentParser(prog="python -m host.flash", description=__doc__.splitlines()[0])
     ap.add_argument("--profile", default="esp32s3")
-    ap.add_argument("--session", default="12345-1", help="myo-readings session (train, run)")
+    ap.add_argument("--session", default="12345-1",
+                    help="myo-readings session (under ORTHOSIS_DATA) to train on")
     ap.add_argument("--build", default="build")
     ap.add_argument("--flash", default="build/flash", help="emulated flash folder")
-    if argv[:1] == ["run"]:
-        ap.add_argument("--seconds", type=float, default=20.0)
-        return _run(ap.parse_args(argv[1:]))
     ap.add_argument("--package", help="package folder (default: the last trained one)")
     ap.add_argument("--port", help="serial port of a real board (mpremote)")
+    ap.add_argument("--key-file", default="clinic.key",
+                    help="the device's key, which signs the package (with --port; default "
+                         "clinic.key)")
+    ap.add_argument("--stroke-mm", type=float, default=20.0,
+                    help="the hand's stroke, from calibration (default 20)")
+    ap.add_argument("--counts-per-n", type=float,
+                    default=config.DEFAULTS["loadcell_counts_per_n"],
+                    help="the load cell's gain, from calibration (default: the emulator's)")
     return _flash(ap.parse_args(argv))
 
 

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from host import evidence, peers
 from host import evaluate as ev
+from host import evidence, peers
 from host import thresholds as th
 
 

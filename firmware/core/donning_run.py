@@ -175,6 +175,6 @@ class Run(Procedure):
         cfg.update(changes)
         try:
             config.save(root, changes)
-        except OSError as e:
+        except (OSError, ValueError) as e:  # the flash refused, or the schema did
             return cm, "W", "shift %d gains %s, not saved: %r" % (cm.shift, list(cm.gains), e)
         return cm, "I", "shift %d gains %s" % (cm.shift, list(cm.gains))

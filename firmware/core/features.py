@@ -22,6 +22,11 @@ Mode 0x03 frames come every DECIMATION raw samples (200 Hz -> 50 Hz) once `windo
 samples were seen; the vector is refreshed every `step` samples (a multiple of
 DECIMATION) and held in between, so the filter downstream always sees 50 Hz.
 
+Every feature is an integer in 0..FEATURE_MAX, the compact forest's 16-bit range
+(core.forest): the envelope of int8 samples stays inside it; a sum that a calibrated
+donning's gains (core.donning, up to 4x) or a long mode 0x01 window could push past it
+saturates there, so host and device still see the same value.
+
 Every extractor keeps running sums over preallocated rings: `push` is O(channels) and
 allocates nothing (heap-locked in tests/mp/alloc_cases.py). `push(sample)` returns True
 when `frame` holds a new 50 Hz vector; `frame` is reused.
@@ -36,7 +41,8 @@ DEFAULT_WINDOW = const(40)  # 200 ms of raw samples: the paper's envelope
 FRAME_HZ = const(50)
 VERSION = const(2)  # of the definitions above; a package for another version is refused
 MAX_WINDOW = const(255)
-MAX_FRAME_WINDOW = const(64)  # 64 x 65535 stays inside the forest's 24-bit feature range
+MAX_FRAME_WINDOW = const(64)
+FEATURE_MAX = const(65535)  # core.forest.FEATURE_MAX
 MAX_DEADBAND = const(64)
 MAX_STEP = const(64)
 
@@ -66,6 +72,7 @@ class RawEnvelope:
         self._pos = 0
         self._seen = 0
 
+    # heap-locked in tests/mp/alloc_cases.py
     def push(self, sample):
         """Add one raw sample; True when self.frame holds a new 50 Hz feature vector."""
         base = self._pos * CHANNELS
@@ -182,7 +189,8 @@ class RawTD:
         if seen % self.step == 0 or seen - self.window < DECIMATION:
             frame = self.frame
             for k in range(4 * CHANNELS):
-                frame[k] = sums[k]
+                v = sums[k]
+                frame[k] = v if v < FEATURE_MAX else FEATURE_MAX
         return True
 
 
@@ -264,9 +272,11 @@ class FrameTD:
         if self._seen < self.window:
             return False
         for c in range(CHANNELS):
+            v = sums[c]
+            d = sums[CHANNELS + c]
             frame[c] = values[c]
-            frame[CHANNELS + c] = sums[c]
-            frame[2 * CHANNELS + c] = sums[CHANNELS + c]
+            frame[CHANNELS + c] = v if v < FEATURE_MAX else FEATURE_MAX
+            frame[2 * CHANNELS + c] = d if d < FEATURE_MAX else FEATURE_MAX
         return True
 
 

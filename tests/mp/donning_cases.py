@@ -24,7 +24,9 @@ def test_map_shifts_channels_and_scales_with_rounding_half_away_from_zero():
         [-2, 2, -1, 1, 0, 1, -1, 3]
     ident = ChannelMap()
     assert ident.identity and ident.apply(x) is x
-    assert list(ChannelMap(0, [1024] * 8).apply([32000] * 8)) == [32767] * 8  # clamped
+    assert list(ChannelMap(0, [1024] * 8).apply([32000] * 8)) == [65535] * 8  # clamped
+    assert list(ChannelMap(1, [256] * 8).apply([60000 + c for c in range(8)])) == [
+        60000 + (c + 1) % 8 for c in range(8)]  # mode 0x01's values keep their range
     raises(ValueError, ChannelMap, 8)
     raises(ValueError, ChannelMap, 0, [256] * 7)
     raises(ValueError, ChannelMap, 0, [2000] * 8)
@@ -107,32 +109,37 @@ def test_at_boot_uses_the_stored_map_of_this_model_only():
 
 def _constant_forest_package(root, reference):
     """A one-leaf compact forest on the time-domain features (p_open 0 always), with a
-    donning reference: enough to boot EMG control and calibrate against."""
+    donning reference, signed with the device's key (provisioned here): enough to boot
+    EMG control and calibrate against."""
     import hashlib
     import json
-    import struct
 
-    from core import featspec, forest
+    from forest_cases import _write
 
-    blob = (struct.pack(forest.HEADER, forest.MAGIC, forest.VERSION, 32, 1, 1,
-                        forest.SCALE_SHIFT, forest.FEAT_SHIFT, 0)
-            + struct.pack("<I", 0) + struct.pack("<I", forest.LEAF << forest.FEAT_SHIFT)
-            + struct.pack("<H", 0))
+    from core import featspec, link, modelpkg
+
     try:
         os.mkdir(root + "/package")
     except OSError:
         pass
-    with open(root + "/package/forest.bin", "wb") as f:
-        f.write(blob)
+    _write(root + "/package/forest.bin", [("leaf", 0)], 32)
+    with open(root + "/package/forest.bin", "rb") as f:
+        blob = f.read()
     manifest = {"format": 2, "model_id": "tiny", "backend": "compact", "classes": [0, 1],
                 "open_index": 1, "n_features": 32, "features": featspec.spec("td", 24, 2, 4),
                 "l_open": 600, "l_close": 600, "median_window_s": 0.5,
                 "donning_reference": reference, "donning": {"gains": "channel",
                                                             "rotate": True},
+                "package_counter": 1,
                 "files": {"forest.bin": {"bytes": len(blob),
                                          "sha256": hashlib.sha256(blob).digest().hex()}}}
-    with open(root + "/package/manifest.json", "w") as f:
-        json.dump(manifest, f)
+    raw = json.dumps(manifest).encode()
+    a = link.Auth(root)
+    a.provision(bytes(range(32)))
+    with open(root + "/package/manifest.json", "wb") as f:
+        f.write(raw)
+    with open(root + "/package/manifest.sig", "w") as f:
+        f.write(modelpkg.signature(a.hmac, raw))
 
 
 def test_donning_at_boot_cues_measures_and_maps_before_the_features():
@@ -143,6 +150,7 @@ def test_donning_at_boot_cues_measures_and_maps_before_the_features():
     ref = [[32] * 8, [16 * v for v in open_pat], [16 * v for v in close_pat]]
     b = FakeBoard(_fresh("donning"))
     _constant_forest_package(b.ROOT, ref)
+    config.save(b.ROOT, {"stroke_mm": 20.0, "loadcell_counts_per_n": 21894.0})  # calibrated
     app = App(b, _cfg(mode="emg", donning_at_boot=True))
     assert app.intent is not None and app.donning is not None
     assert app.envelope.n_features == 32  # the package's spec built the extractor
@@ -160,13 +168,15 @@ def test_donning_at_boot_cues_measures_and_maps_before_the_features():
         k += 1
         assert app.intent.filter._count == 0  # no control while it calibrates
         if k % 200 == 0:
-            b.tx = bytearray()  # telemetry of every frame; nobody reads it here
+            b.tx = []  # telemetry of every frame; nobody reads it here
     assert k == 2401
+    app.log.flush()  # the event log queues lines in RAM; the run loop writes them
     assert [ln.split("DONNING ")[1] for ln in b.logged("DONNING")][:4] == [
         "calibrating: rest, open, rest, close", "rest", "open", "rest"]
     assert app.cmap.shift == 2
     assert list(app.cmap.gains) == [256] * 8  # the same amplitudes as the reference
-    saved, _ = config.load(b.ROOT)
+    saved, err = config.load(b.ROOT)
+    assert err is None, err
     assert saved["donning_shift"] == 2 and saved["donning_model"] == "tiny"
     assert saved["donning_at_boot"] is False  # one-shot
     # the next boot uses the stored map without calibrating again

@@ -1,10 +1,16 @@
 """A board for core tests that runs under CPython and MicroPython alike.
 
 Time moves only in sleep_until; the tendon is an ideal velocity source (15 mm/s at full
-duty) and the load cell reads a force the test sets. Enough to exercise the core's
-decisions without the emulator.
+duty) while the clutch is engaged, and the hand pulls it home at 50 mm/s while it is
+open; the load cell reads a force the test sets, with the few counts of noise a live
+HX711 always has. Enough to exercise the core's decisions without the emulator.
+
+What the control step calls (encoder, load cell, motor, serial) allocates nothing when
+`record` is off, so a test can run App.step with the heap locked: the float physics is
+computed in sleep_until (and again only when a test moved x or the force itself).
 """
 import os
+from array import array
 
 
 class FakeCell:
@@ -13,7 +19,13 @@ class FakeCell:
         self.force = 0.0
         self.value = None  # when set, read() returns this instead (bad input tests)
         self.silent = False
+        self.noise = 40  # counts, peak: a working HX711 is never exactly repeatable
+        self.n_per_mm = 2.0  # the hand's resistance as the tendon retracts
+        self.board = None
         self.reads = 0
+        self._lcg = 12345
+        self._seen = (None, None, None)  # (x, force, n_per_mm) the base was computed for
+        self._base = 0
 
     def ready(self):
         return not self.silent
@@ -22,7 +34,20 @@ class FakeCell:
         self.reads += 1
         if self.value is not None:
             return self.value
-        return int(self.force * self.counts_per_n)
+        self._lcg = (self._lcg * 75 + 74) % 65537  # small ints: no bignum per read
+        dither = self._lcg % (2 * self.noise + 1) - self.noise if self.noise else 0
+        return self.base() + dither
+
+    def base(self):
+        """The noiseless conversion of the force and the hand at the board's x, computed
+        again only when one of them is a new object (floats are heap objects)."""
+        x = self.board.x if self.board is not None else None
+        s = self._seen
+        if x is not s[0] or self.force is not s[1] or self.n_per_mm is not s[2]:
+            hand = self.n_per_mm * x if x is not None else 0.0
+            self._base = int((self.force + hand) * self.counts_per_n)
+            self._seen = (x, self.force, self.n_per_mm)
+        return self._base
 
 
 class FakeCentral:
@@ -48,12 +73,23 @@ class FakeBoard:
         self.t = 0
         self.x = 0.0
         self.duty = 0
-        self.duties = []
+        self.duties = array("h")  # every duty given (2 bytes each: long tests fit the heap)
+        self.engaged = False
+        self.wdt_ms = 0
+        self.feeds = 0
+        self.cause = "power-on"
         self.pressed = False
         self.jammed = False
         self.loadcell = FakeCell()
+        self.loadcell.board = self
+        self.record = True  # keep every duty and TX chunk (off: heap-locked tests)
+        self.tx_bytes = 0
+        self.last_tx = bytearray(256)  # the newest chunk written, also when not recording
+        self.last_tx_n = 0
+        self._counts = 0
+        self._x_counted = None  # the x object _counts was computed for
         self.lines = []
-        self.tx = bytearray()
+        self.tx = []  # chunks written (small blocks: no large contiguous buffer to grow)
         self.rx = b""
         self.handler = None
         self.myo_mode = None
@@ -65,11 +101,15 @@ class FakeBoard:
     def sleep_until(self, t):
         d = ((t - self.ticks_us() + 0x20000000) & 0x3FFFFFFF) - 0x20000000
         if d > 0:
-            if not self.jammed:
+            if not self.engaged:
+                self.x -= 50.0 * d / 1e6  # the hand's tone pays the free spool out
+            elif not self.jammed:
                 self.x += 15.0 * self.duty / 1000.0 * d / 1e6
-                if self.x < 0.0:
-                    self.x = 0.0
+            if self.x < 0.0:
+                self.x = 0.0
             self.t += d
+        self._count()  # the physics in floats here, so the step reads integers
+        self.loadcell.base()
         for h in list(self.hooks):
             if self.t >= h[0]:
                 self.hooks.remove(h)
@@ -77,10 +117,32 @@ class FakeBoard:
 
     def motor(self, duty):
         self.duty = duty
-        self.duties.append(duty)
+        if self.record:
+            self.duties.append(duty)
+
+    def clutch(self, engaged):
+        self.engaged = bool(engaged)
+
+    def wdt_start(self, ms):
+        self.wdt_ms = ms
+
+    def wdt_feed(self):
+        self.feeds += 1
+
+    def reset_cause(self):
+        return self.cause
+
+    def repl(self):
+        self.repl_given = True
 
     def encoder(self):
-        return int(self.x * self.COUNTS_PER_MM)
+        return self._count()
+
+    def _count(self):
+        if self.x is not self._x_counted:  # a test or sleep_until moved the tendon
+            self._counts = int(self.x * self.COUNTS_PER_MM)
+            self._x_counted = self.x
+        return self._counts
 
     def button(self):
         return self.pressed
@@ -92,10 +154,18 @@ class FakeBoard:
         raise OSError(19)  # no radio on this board: tests attach FakeCentral
 
     def serial_write(self, data):
-        self.tx.extend(data)
-        return len(data)
+        n = len(data)
+        self.tx_bytes += n
+        if n <= len(self.last_tx):
+            self.last_tx[:n] = data
+            self.last_tx_n = n
+        if self.record:
+            self.tx.append(bytes(data))
+        return n
 
     def serial_read(self, buf):
+        if not self.rx:
+            return 0
         n = min(len(buf), len(self.rx))
         buf[:n] = self.rx[:n]
         self.rx = self.rx[n:]
@@ -109,16 +179,22 @@ class FakeBoard:
     def console(self, line):
         self.lines.append(line)
 
+    def append(self, path, text):
+        with open(path, "a") as f:
+            f.write(text)
+            return f.seek(0, 2)
+
     def records(self):
         """Telemetry records the app framed onto the serial link."""
         from core import frames, link
 
         d = frames.Decoder()
         out = []
-        for b in self.tx:
-            n = d.feed(b)
-            if n >= 2 and d.body[1] == link.TELEMETRY:
-                out.append(bytes(d.body[2:n]))
+        for chunk in self.tx:
+            for b in chunk:
+                n = d.feed(b)
+                if n >= 2 and d.body[1] == link.TELEMETRY:
+                    out.append(bytes(d.body[2:n]))
         return out
 
     def logged(self, word):

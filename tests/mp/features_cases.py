@@ -95,6 +95,20 @@ def test_frame_td_known_answers():
     assert v.push(_one(7)) and v.frame[0] == 7
 
 
+def test_features_saturate_at_the_forests_16_bits():
+    """A calibrated donning's gains (samples up to 4 x 128) over a long window, or a long
+    mode 0x01 window of large values, would pass 65535: the feature saturates there."""
+    td = RawTD(255, 2, 4)
+    for k in range(300):
+        td.push(_one(512 if k % 2 else -512))
+    assert _block(td.frame, 0) == 65535 and _block(td.frame, 1) == 65535
+    assert _block(td.frame, 2) == 255 and _block(td.frame, 3) == 255  # counts stay exact
+    f = FrameTD(10)
+    for _ in range(12):
+        f.push([60000] * 8)
+    assert list(f.frame) == [60000] * 8 + [65535] * 8 + [0] * 8
+
+
 def test_envelope_keeps_the_papers_definition():
     env = RawEnvelope(4)
     for v in STREAM[:4]:
