@@ -211,6 +211,20 @@ def test_package_refused(flashed, change, reason) -> None:
         _load(flashed)
 
 
+@pytest.mark.parametrize("change", [
+    lambda m: m["features"].update(window=24, envelope_window=24),
+    lambda m: m.update(donning_reference=[[0] * 8, [9] * 8, [9] * 8]),
+    lambda m: m.update(donning={"gains": "channel", "rotate": False}),
+])
+def test_feature_spec_and_donning_data_are_covered_by_the_signature(flashed, change) -> None:
+    """The features the device computes and the donning reference it calibrates against
+    are manifest fields: changed by anyone without the key, the package is refused."""
+    _load(flashed)
+    _edit(flashed, change, sign=False)
+    with pytest.raises(modelpkg.ModelError, match="package signature invalid"):
+        _load(flashed)
+
+
 def test_truncated_forest_with_matching_checksum_refused(flashed) -> None:
     blob = (flashed / "package" / "forest.bin").read_bytes()[:-6]
     (flashed / "package" / "forest.bin").write_bytes(blob)

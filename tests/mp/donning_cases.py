@@ -107,6 +107,23 @@ def test_at_boot_uses_the_stored_map_of_this_model_only():
     assert run is not None and run.gain_mode == "global"
 
 
+def test_config_schema_checks_the_stored_map():
+    """The map config.json carries is checked like every other key (core.schema): a
+    shift past the 8 electrodes, gains outside 1/4..4 or not one per channel are refused."""
+    from core import config
+
+    c = dict(config.DEFAULTS)
+    for bad in ({"donning_shift": 8}, {"donning_shift": -1}, {"donning_gains": [256] * 7},
+                {"donning_gains": [256] * 7 + [2000]}, {"donning_gains": [256.0] * 8},
+                {"donning_model": "x" * 200}, {"donning_at_boot": 1}):
+        assert config.merge(c, bad), bad
+    assert c == config.DEFAULTS
+    ok = {"donning_shift": 7, "donning_gains": [64] * 4 + [1024] * 4, "donning_model": "m",
+          "donning_at_boot": True}
+    assert config.merge(c, ok) is None and c["donning_gains"][7] == 1024
+    assert config.merge(c, {"donning_gains": []}) is None  # no gains: all 256
+
+
 def _constant_forest_package(root, reference):
     """A one-leaf compact forest on the time-domain features (p_open 0 always), with a
     donning reference, signed with the device's key (provisioned here): enough to boot
