@@ -54,16 +54,16 @@ ALLOC_STEPS = 100  # control steps whose allocation is counted, each on a collec
 KEYS = (
     "heap", "mpy", "payloads", "frames",
     "frontend_us_per_payload", "intent_us_per_frame", "classify_us_per_frame",
-    "filter_us_per_frame", "intent_alloc_b_per_frame", "donning_map_us_per_payload",
-    "features", "framing_us_per_frame", "telemetry_pack_us", "link_send_us",
+    "filter_us_per_frame", "donning_map_us_per_payload", "features",
+    "framing_us_per_frame", "telemetry_pack_us", "link_send_us",
     "button_steps", "button_step_us", "button_step_max_us", "button_gc_us",
     "emg_steps", "emg_step_us", "emg_step_max_us", "emg_frames", "emg_frame_step_us",
     "emg_gc_us",
     "done",
 )
 # ... and these, which may be 0 (what the control step allocates: nothing, we hope)
-ZERO_KEYS = ("button_alloc_b_per_step", "emg_alloc_b_per_step", "emg_alloc_frames",
-             "button_alloc_events", "emg_alloc_events")
+ZERO_KEYS = ("intent_alloc_b_per_frame", "button_alloc_b_per_step", "emg_alloc_b_per_step",
+             "emg_alloc_frames", "button_alloc_events", "emg_alloc_events")
 
 
 def write_payloads(rec, path: Path) -> int:
@@ -80,11 +80,16 @@ def write_payloads(rec, path: Path) -> int:
     return len(notes)
 
 
+FAKEBOARD_ID = "0102030405060708"  # tests/mp/fakeboard.py FakeBoard.DEVICE_ID: the board
+# bench_pipeline runs the app on, which the package must be signed for
+
+
 def stage_package(package: Path, root: Path) -> Path:
     """A flash root whose package/ holds what the device gets (the listed files and the
-    manifest, signed with that root's own key): never the model.py beside them."""
+    manifest, signed with that root's own key for the bench's board): never the model.py
+    beside them."""
     root.mkdir(parents=True, exist_ok=True)
-    plant_package(root, package)
+    plant_package(root, package, device_id=FAKEBOARD_ID)
     return root
 
 

@@ -25,7 +25,8 @@ use_firmware()
 from core import auth, config, faults, frames, link, telemetry  # noqa: E402
 
 MODES = {"emg": 0, "button": 1, "host": 2, "monitor": 3}
-MODE_NAMES = {v: k for k, v in MODES.items()} | {4: "maintenance"}
+MODE_NAMES = {v: k for k, v in MODES.items()} | {4: "maintenance",
+                                                  link.MODE_WITHHELD: "not told (key not proved)"}
 REASONS = {link.R_VERSION: "protocol version", link.R_MALFORMED: "malformed",
            link.R_UNAUTH: "not authenticated", link.R_REPLAY: "replayed",
            link.R_UNKNOWN: "unknown message", link.R_DENIED: "refused in this state",
@@ -155,11 +156,15 @@ def parse_info(payload: bytes) -> Info:
     return Info(v, dev, nonce, bool(prov), mode, faults, last, payload[head:].decode())
 
 
+POLL_FRESH_S = 0.2  # the reader polls every ~20 ms (a transport read's wait)
+
+
 class DeviceLink:
     def __init__(self, transport: Transport, key: bytes | None = None, timeout: float = 3.0):
         self.transport = transport
         self.timeout = timeout
         self._hmac = auth.Hmac(key) if key is not None else None
+        self._proved = False
         self.info: Info | None = None
         self.counter = 0
         self.telemetry: list[tuple] = []
@@ -167,6 +172,12 @@ class DeviceLink:
         self.on_telemetry: Callable[[tuple], None] | None = None
         self.on_raw: Callable[[int, bytes], None] | None = None  # (device ticks, payload)
         self.error: Exception | None = None
+        # set while the device must stream (a recording, a check: telemetry at 50 Hz):
+        # this long without one frame, it is lost, whatever the transport says (a board
+        # that hangs and resets keeps its USB port open, so no read ever fails)
+        self.silence_s: float | None = None
+        self.heard = time.monotonic()  # the last frame from the device
+        self._polled = self.heard  # the reader's last look at the transport
         self._replies: queue.Queue[tuple[int, bytes]] = queue.Queue()
         self._decoder = frames.Decoder()
         self._wire = bytearray(frames.MAX_WIRE + 1)
@@ -196,9 +207,11 @@ class DeviceLink:
             except Exception as e:  # port gone (device unplugged, emulator stopped)
                 self.error = e
                 return
+            self._polled = time.monotonic()
             for b in data:
                 n = d.feed(b)
                 if n >= 2:
+                    self.heard = time.monotonic()
                     self._dispatch(d.body[1], bytes(d.body[2:n]))
 
     def _dispatch(self, typ: int, payload: bytes) -> None:
@@ -238,19 +251,21 @@ class DeviceLink:
         """Sign and send under one lock: two threads (a lease beside a protocol) cannot
         send their counters out of order, which the device would refuse as replays."""
         with self._lock:
-            return self.request(self.signed(typ, inner), expect)
+            got = self.request(self.signed(typ, inner), expect)
+            self._proved = True  # the device took a MAC under our key on this link
+            return got
 
     def request(self, body: bytes, expect: tuple[int, ...]) -> tuple[int, bytes]:
         typ = body[1]
         with self._lock:
             while not self._replies.empty():
                 self._replies.get_nowait()
-            self._check_alive()
+            self.check_alive()
             try:
                 self.send_raw(body)
             except OSError as e:
                 self.error = e
-                self._check_alive()
+                self.check_alive()
             deadline = time.monotonic() + self.timeout
             while True:
                 left = deadline - time.monotonic()
@@ -260,24 +275,45 @@ class DeviceLink:
                 try:  # short waits: a port that goes away is noticed at once
                     rtyp, payload = self._replies.get(timeout=min(left, 0.1))
                 except queue.Empty:
-                    self._check_alive()
+                    self.check_alive()
                     continue
                 if rtyp == link.NAK and payload[:1] == bytes((typ,)):
                     raise Refused(typ, payload[1])
                 if rtyp in expect and (rtyp != link.ACK or payload[:1] == bytes((typ,))):
                     return rtyp, payload
 
-    def _check_alive(self) -> None:
+    def check_alive(self) -> None:
+        """Raise Unreachable if the device is gone: the port failed, a request went
+        unanswered, or it has sent nothing for silence_s (when set)."""
+        now = time.monotonic()
+        quiet = now - self.heard
+        # silent only as the reader saw it: after this process was not scheduled for a
+        # while, what the device sent meanwhile is still unread, not missing
+        looked = now - self._polled < POLL_FRESH_S
+        if self.error is None and self.silence_s is not None and quiet > self.silence_s \
+                and looked:
+            self.error = Unreachable(f"the device sent nothing for {quiet:.1f} s (hung, "
+                                     "reset or off): check it and the cable, then connect "
+                                     "again")
+        if isinstance(self.error, Unreachable):  # already says what happened
+            raise Unreachable(str(self.error))
         if self.error is not None:
             raise Unreachable(f"the device went away ({self.error}): check the cable or "
                               "the power, then connect again")
 
     # the device's operations -------------------------------------------------------------------
 
-    def hello(self) -> Info:
+    def hello(self, prove: bool = True) -> Info:
+        """INFO. Over BLE the device tells a host that has not proved its key only who it
+        is (no mode, faults or model): with a key (and `prove`), this proves it (AUTH) and
+        asks again."""
         _, payload = self.request(link.body(link.HELLO), (link.INFO,))
         self.info = parse_info(payload)
         self.counter = max(self.counter, self.info.last_counter)
+        if prove and self.info.mode == link.MODE_WITHHELD and self._hmac is not None \
+                and self.info.provisioned and not self._proved:
+            self.authed(link.AUTH)
+            return self.hello()
         return self.info
 
     def provision(self, key: bytes) -> None:

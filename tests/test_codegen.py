@@ -51,7 +51,8 @@ def fit(X: np.ndarray, y: np.ndarray, **kw: object) -> RandomForestClassifier:
 
 
 def export(model: RandomForestClassifier, out: Path, model_id: str = "m") -> Package:
-    return export_forest(model, out, model_id=model_id, extra_manifest=EXTRA)
+    """m2cgen's package: shipped only when asked for (auto ships the compact forest)."""
+    return export_forest(model, out, model_id=model_id, extra_manifest=EXTRA, backend="m2cgen")
 
 
 def assert_matches_sklearn(model: RandomForestClassifier, pkg: Package, X: np.ndarray) -> int:
@@ -123,7 +124,9 @@ def test_manifest(real_10x8) -> None:
     for name, entry in m["files"].items():
         data = (pkg.dir / name).read_bytes()
         assert entry == {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
-    assert (pkg.dir / "model.py").read_text().startswith("def add_vectors")
+    code = (pkg.dir / "model.py").read_text().splitlines()
+    assert code[1] == "# ruff: noqa"  # generated: a package written in a checkout stays lint clean
+    assert code[2].startswith("def add_vectors")
 
 
 def test_mpy_is_reproducible_across_dirs(tmp_path: Path) -> None:

@@ -24,8 +24,8 @@ def test_demo_scores_the_commands_the_firmware_issued(tmp_path, capsys):
     assert all(report["frame_for_frame"].values())
     assert report["summary"] == report["offline_summary"]  # the same metrics either way
     assert report["speed_x"] > 0
-    pkg = tmp_path / "flash" / "package"
-    assert (pkg / "model.mpy").exists() or (pkg / "forest.bin").exists()
+    assert (tmp_path / "flash" / "package" / "forest.bin").exists()  # auto: compact
+    assert report["backend"] == "compact"
     assert not list((tmp_path / "flash").rglob("core/*.py"))  # the device gets .mpy only
 
 

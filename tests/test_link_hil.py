@@ -4,20 +4,21 @@ the flashed firmware in the MicroPython unix port."""
 from __future__ import annotations
 
 import os
+import struct
 import threading
 import time
 
 import numpy as np
 import pytest
 
-from core import faults, frames, link
+from core import faults, frames, link, telemetry
 from drivers import ble_link
 from drivers.bleutil import le_bytes
 from hil import maintenance
 from hil.emg_source import Replay
 from hil.plant import Plant, PlantParams
 from hil.rig import Rig
-from hil.serial_port import SerialPort
+from hil.serial_port import BACKLOG_MAX, SerialPort
 from host import devlink
 from host.devlink import DeviceLink, Refused, SerialTransport
 
@@ -56,12 +57,12 @@ def session(make_flash, split):
     rec = split.test
     emg = np.tile(rec.emg, (int(RUN_S // rec.duration_s) + 1, 1))
     port = SerialPort(pty=True)
-    # the host runs on wall time, the rig at most 20x faster: a lease of a minute of device
+    # the host runs on wall time, the rig at most 10x faster: a lease of a minute of device
     # time is a few seconds of the host's, and a host reading the pty keeps up with the
     # telemetry on a busy machine too (a device that outruns its host drops frames, by
     # design: the test is of the link, not of how fast the emulator can go)
     rig = Rig(flash, Plant(PlantParams(), seed=8), Replay(emg, rec.rate_hz, rec.emg_mode),
-              serial=port, max_speed=20.0)
+              serial=port, max_speed=10.0)
     out: list = []
     runner = threading.Thread(target=lambda: out.append(rig.run(RUN_S)), daemon=True)
     runner.start()
@@ -121,9 +122,14 @@ def test_host_link_end_to_end(session):
     res = out[0]
     assert res.returncode == 0
     # telemetry at the EMG rate with no gaps, as the host received it
-    assert _wait(lambda: len(dev.telemetry) >= len(res.telemetry) - 5, 10)
+    # all of it but what was still in the USB FIFO when the rig powered off: a host that
+    # lags (a loaded machine) leaves more there, never more than the FIFO holds
+    fifo_frames = BACKLOG_MAX // struct.calcsize(telemetry.FORMAT)
+    assert _wait(lambda: len(dev.telemetry) >= len(res.telemetry) - fifo_frames, 10), (
+        len(dev.telemetry), len(res.telemetry))
     frames = np.array([r[1] for r in dev.telemetry])
-    assert np.all(np.diff(frames) == 1), "gap in the telemetry the host received"
+    gaps = [(int(frames[i]), int(d)) for i, d in enumerate(np.diff(frames)) if d != 1]
+    assert not gaps, f"gaps in the telemetry the host received (after frame, size): {gaps}"
     t = np.array([r[0] for r in res.telemetry], dtype=float)
     streamed_s = (t[-1] - t[0]) / 1e6
     assert streamed_s > RUN_S - 2.0
@@ -171,11 +177,12 @@ def test_ble_link_needs_bonding_and_authentication(make_flash, split, tmp_path):
 
     ble = DeviceLink(BleTransport("orthosis", backend=backend_for(radio)), key=key,
                      timeout=10.0)
-    info = ble.hello()
+    info = ble.hello(prove=False)  # bonded, the key not proved yet: who it is, no more
     assert info.provisioned and info.device_id == usb.info.device_id
-    with pytest.raises(Refused) as e:  # no provisioning over the air, even when bonded
+    assert info.mode == link.MODE_WITHHELD and not info.faults and not info.model
+    with pytest.raises(Refused) as e:  # no provisioning over the air, even when bonded:
         ble.request(link.body(link.PROVISION, os.urandom(32)), (link.ACK,))
-    assert e.value.reason == link.R_UNAUTH
+    assert e.value.reason == link.R_DENIED  # refused before any MAC is looked at (R11-5)
     # bonded but not yet proved the key: no health data, no configuration, no log
     for body in (link.body(link.CONFIG_GET, b"stroke_mm"), link.body(link.LOG_FETCH, bytes(4)),
                  link.body(link.MODEL_INFO)):
@@ -209,11 +216,12 @@ def test_the_repl_is_handed_over_only_in_maintenance(make_flash, tmp_path):
     runner.start()
     with pytest.raises(hflash.FlashError, match="not in maintenance"):
         hflash.enter_repl(port.path)
+    usb_id = "e0e0e0e0e0e00001"  # enter_repl returns it: the package is signed for it
     rig.stop()
     runner.join(timeout=60)
     said: list[str] = []
-    res = maintenance.session(flash, lambda p, r: said.append(hflash.enter_repl(p) or "ok"),
-                              seconds=6.0)
+    res = maintenance.session(flash, lambda p, r: said.append(
+        "ok" if hflash.enter_repl(p) == usb_id else "another id"), seconds=6.0)
     assert said == ["ok"]
     assert any("REPL (maintenance)" in ln for ln in res.console)
     assert res.trace["duty"].max() <= 0 and res.trace["clutch"].max() == 0  # inert

@@ -127,6 +127,28 @@ class _Cpu:
         return v
 
 
+def device_id():
+    """The emulated chip's id (the rig's ORTHO_DEVICE_ID): INFO's, what a package names."""
+    return bytes.fromhex(os.getenv("ORTHO_DEVICE_ID") or "e0e0e0e0e0e00001")
+
+
+RESET_EXIT = const(75)  # the process's exit status for machine.reset() (hil/rig.py)
+
+
+def reset(why=None):
+    """main.py's last resort (REVIEW11 R11-10), as on the board: the reason on the console,
+    then the reset. The unix port has no machine.reset: the process ends with RESET_EXIT and
+    the rig powers the board up again (its pins float meanwhile: motor off, clutch open).
+    The emulator's own SystemExit (powered off, a broken link) ends it as it is."""
+    if isinstance(why, SystemExit):
+        raise why
+    try:
+        print("RESET after %r" % (why,))
+    except BaseException:
+        pass
+    raise SystemExit(RESET_EXIT)
+
+
 class Board:
     PROFILE = os.getenv("ORTHO_PROFILE") or "esp32s3"
     ROOT = "."
@@ -137,9 +159,12 @@ class Board:
         tx = os.getenv("ORTHO_EMU_TX")
         if rx is None or tx is None:
             raise SystemExit("emulated board needs ORTHO_EMU_RX/TX (run it from hil/)")
+        fault = os.getenv("ORTHO_BOOT_FAULT")
+        if fault:  # a test's: an exception escaping main.py
+            raise RuntimeError("injected at boot: " + fault)
         self._rx = open("/dev/fd/" + rx, "rb")
         self._tx = open("/dev/fd/" + tx, "wb")
-        self.DEVICE_ID = bytes.fromhex(os.getenv("ORTHO_DEVICE_ID") or "e0e0e0e0e0e00001")
+        self.DEVICE_ID = device_id()
         self._reset_cause = os.getenv("ORTHO_RESET_CAUSE") or "power-on"
         factor = float(os.getenv("ORTHO_COST_FACTOR") or "0")
         self._factor16 = int(factor * 16 + 0.5)  # integer arithmetic: no float per call
@@ -162,7 +187,7 @@ class Board:
         self._fed = 0
         self._head = bytearray(_REPLY_HEAD_LEN)
         self._body = bytearray(512)
-        self._req = bytearray(_SYNC_HEAD + _ACT * _ACT_MAX + _REQ_MAX + 2 + _TX_MAX)
+        self._req = bytearray(_SYNC_HEAD + _ACT * _ACT_MAX + _REQ_MAX + 4 + _TX_MAX)
         self._acts = 0
         self._req_len = 0
         self._req_n = 0
@@ -426,6 +451,12 @@ class Board:
         if self._req_len:
             req[end:end + self._req_len] = memoryview(self._reqs)[:self._req_len]
             end += self._req_len
+        # what the USB RX FIFO can take: the rig sends no more (the CDC NAKs the rest, and
+        # the host's write waits: USB is flow-controlled, nothing is lost)
+        if self._in_pos >= self._in_len:
+            self._in_pos = self._in_len = 0
+        struct.pack_into("<H", req, end, len(self._in) - self._in_len)
+        end += 2
         n_tx = 0
         if self.tx.used():
             a, b = self.tx.chunks(self._tx_room)  # what the host's USB FIFO takes now
@@ -474,10 +505,8 @@ class Board:
         take = n_rx if n_rx <= room_in else room_in
         self._read_into(memoryview(self._in)[self._in_len:], take)
         self._in_len += take
-        while n_rx > take:  # more than the UART buffer holds: the rest is lost
-            k = n_rx - take if n_rx - take < len(body) else len(body)
-            self._read_into(body, k)
-            take += k
+        if n_rx > take:  # the room sent with the sync is all the rig may send
+            raise SystemExit("emulator link: %d USB bytes for %d of room" % (n_rx, take))
         if now_events:
             import bluetooth
 

@@ -56,7 +56,7 @@ def from_spec(s, emg_mode):
     device cannot compute it. A spec without `kind` (packages made before VERSION 2) is
     the paper's feature of its EMG mode."""
     if not isinstance(s, dict):
-        raise ValueError("no feature spec")
+        raise ValueError("manifest has no feature spec")
     if s.get("emg_mode") != emg_mode:
         raise ValueError("model wants EMG mode %r, device runs %r" % (s.get("emg_mode"),
                                                                        emg_mode))

@@ -2,11 +2,11 @@
 
     MICROPYPATH=IMAGE:ROOT/package micropython -X heapsize=192K bench_pipeline.py PAYLOADS ROOT
 
-PAYLOADS (or $BENCH_PAYLOADS) is a file of Myo mode 0x03 notifications, 16 bytes each
-(two 200 Hz samples of 8 int8), in arrival order. ROOT (or $BENCH_ROOT) is a flash folder
-whose package/ holds manifest.json and what it lists (model.mpy or forest.bin), loaded
-with core.modelpkg as the device does (the package's feature spec builds the extractor).
-Knobs: $BENCH_REPEAT passes over the file for the pipeline figures (best pass
+PAYLOADS (or $BENCH_PAYLOADS) is a file of Myo mode 0x03 notifications, 16 bytes each (two
+200 Hz samples of 8 int8), in arrival order. ROOT (or $BENCH_ROOT) is a flash folder whose
+package/ holds manifest.json and the model file it lists (forest.bin, or model.mpy),
+loaded with core.modelpkg as the device does (the package's feature spec builds the
+extractor). Knobs: $BENCH_REPEAT passes over the file for the pipeline figures (best pass
 reported, default 3), $BENCH_LIMIT payloads per pass (default all), $BENCH_STEPS counted
 control steps per App run (button default 3000; EMG default one per payload left, as at
 100 notifications/s and 100 Hz), $BENCH_WARMUP uncounted steps first (default 100),

@@ -124,10 +124,10 @@ def test_config_schema_checks_the_stored_map():
     assert config.merge(c, {"donning_gains": []}) is None  # no gains: all 256
 
 
-def _constant_forest_package(root, reference):
+def _constant_forest_package(root, reference, device_id):
     """A one-leaf compact forest on the time-domain features (p_open 0 always), with a
-    donning reference, signed with the device's key (provisioned here): enough to boot
-    EMG control and calibrate against."""
+    donning reference, signed with the device's key (provisioned here) for this device:
+    enough to boot EMG control and calibrate against."""
     import hashlib
     import json
 
@@ -147,7 +147,7 @@ def _constant_forest_package(root, reference):
                 "l_open": 600, "l_close": 600, "median_window_s": 0.5,
                 "donning_reference": reference, "donning": {"gains": "channel",
                                                             "rotate": True},
-                "package_counter": 1,
+                "package_counter": 1, "device_id": device_id,
                 "files": {"forest.bin": {"bytes": len(blob),
                                          "sha256": hashlib.sha256(blob).digest().hex()}}}
     raw = json.dumps(manifest).encode()
@@ -166,7 +166,7 @@ def test_donning_at_boot_cues_measures_and_maps_before_the_features():
     close_pat = [6, 15, 12, 5, 25, 20, 26, 24]
     ref = [[32] * 8, [16 * v for v in open_pat], [16 * v for v in close_pat]]
     b = FakeBoard(_fresh("donning"))
-    _constant_forest_package(b.ROOT, ref)
+    _constant_forest_package(b.ROOT, ref, b.DEVICE_ID.hex())
     config.save(b.ROOT, {"stroke_mm": 20.0, "loadcell_counts_per_n": 21894.0})  # calibrated
     app = App(b, _cfg(mode="emg", donning_at_boot=True))
     assert app.intent is not None and app.donning is not None
