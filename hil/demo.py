@@ -134,8 +134,8 @@ def replay(package: Path, test: se.Session, build: Path, profile: str, seed: int
     (flash / "events.log").unlink(missing_ok=True)
     src = Replay(rec.emg, rec.rate_hz, rec.emg_mode)
     rig = Rig(flash, Plant(plant_params, seed=seed), src, profile=profile)
-    if interp is not None:
-        rig.micropython = interp.path
+    if interp is not None:  # what it runs, and so how it boots (frozen boot.py or the flash's)
+        rig.micropython, rig.frozen = interp.path, interp.frozen
     rig.effort = _effort_from(rec, src)
     cpu0 = _cpu_s()
     res = rig.run(BOOT_TO_STREAM_S + rec.span_s + 0.5)
