@@ -121,12 +121,18 @@ def bench_pipeline(src, root, repeat):
     best = None
     alloc = 0
     alloc_frames = 0
+    # made once and reset every pass: the 64-bit wrapper's heap has no room to spare for
+    # a second set of the costliest extractors' rings beside the model
+    fe = manifest.pop("extractor")
+    fx = featspec.from_spec(spec, myo.EMG_RAW)
+    filt = intent.Intent(clf, it.filter.size, it.thresholds.l_open, it.thresholds.l_close)
+    probe = intent.Intent(clf, it.filter.size, it.thresholds.l_open, it.thresholds.l_close)
     for rep in range(repeat):
-        fe = featspec.from_spec(spec, myo.EMG_RAW)
-        fx = featspec.from_spec(spec, myo.EMG_RAW)
+        fe.reset()
+        fx.reset()
         it.reset()
-        filt = intent.Intent(clf, it.filter.size, it.thresholds.l_open, it.thresholds.l_close)
-        probe = intent.Intent(clf, it.filter.size, it.thresholds.l_open, it.thresholds.l_close)
+        filt.reset()
+        probe.reset()
         t_fe = t_it = t_clf = t_filt = t_map = 0
         n_pay = n_frames = opens = 0
         src.rewind()
