@@ -92,7 +92,8 @@ class _Sck:
             self._level = 0
 
 
-_TRACE = open(os.getenv("ORTHO_COST_TRACE"), "a") if os.getenv("ORTHO_COST_TRACE") else None
+_TRACE_PATH = os.getenv("ORTHO_COST_TRACE")  # a diagnostic: each step's CPU, appended
+_TRACE = open(_TRACE_PATH, "a") if _TRACE_PATH else None
 _TRACE_US = int(os.getenv("ORTHO_COST_TRACE_US") or "300")
 _CPU_MASK = const(0x1FFFFFF)  # CPU us wrap (33 s): small ints, even times the factor
 
