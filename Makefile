@@ -10,6 +10,10 @@ FLASH   ?= $(BUILD)/flash
 PORT    ?=
 PACKAGE ?=
 RUN_S   ?= 20
+TRAIN   ?=
+TEST    ?=
+CAL     ?=
+DONNING ?=
 COST    ?= 62
 SOAK_H  ?= 4
 SEEDS   ?= 3
@@ -39,8 +43,12 @@ $(STAMP): requirements.txt pyproject.toml
 demo: setup
 	$(PY) -m hil.study --out $(BUILD)/study --seeds $(SEEDS)
 
+# replay: TRAIN=recording TEST=recording [PACKAGE=dir] [CAL=recording | DONNING=1]; else SESSION halves
 replay: setup
-	$(PY) -m hil.demo --session $(SESSION) --profile $(PROFILE) --build $(BUILD)/demo
+	$(PY) -m hil.demo --profile $(PROFILE) --build $(BUILD)/demo \
+		$(if $(TEST),--test $(TEST) $(if $(TRAIN),--train $(TRAIN)) \
+		$(if $(CAL),--calibration $(CAL)) $(if $(DONNING),--donning),--session $(SESSION)) \
+		$(if $(PACKAGE),--package $(PACKAGE))
 
 test: setup
 	$(PY) -m pytest

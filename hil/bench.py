@@ -1,12 +1,15 @@
 """Per-operation figures of the firmware, in one run: pipeline, telemetry framing and
 control step inside MicroPython, peak heap and emulator speed from the HIL demo.
 
-    python -m hil.bench --profile esp32s3 --build build/bench
+    python -m hil.bench --profile esp32s3 --build build/bench [--forest limits|cv]
 
-Each figure on every interpreter there is, side by side: the device's v1.28.0 as a 32-bit
-build with the firmware frozen in (the device-representative column) and, while it
-exists, the 64-bit wrapper running the firmware as .mpy files (labelled; it doubles small
-objects and loads code ~30 % larger). Prints a table and writes BUILD/bench.json.
+The model is the costliest package training may ship for the profile (time-domain
+features over the longest window, a forest grown to the profile's limits; `--forest cv`:
+the one training chooses for the session). Each figure on every interpreter there is,
+side by side: the device's v1.28.0 as a 32-bit build with the firmware frozen in (the
+device-representative column) and, while it exists, the 64-bit wrapper running the
+firmware as .mpy files (labelled; it doubles small objects and loads code ~30 % larger).
+Prints a table and writes BUILD/bench.json.
 Reports, never judges: no figure here is checked against a wall-clock limit (they are
 the unix port on this host, not the MCU). The heap figures are the firmware's own and
 are shown against the profile's budget.
@@ -22,18 +25,25 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from codegen import unixport
+from codegen.export import export_forest
 from codegen.measure import unix_march
 from hil import demo
 from hil.emg_source import Replay
 from hil.rig import HEAPS
+from host import donning as dn
 from host import evaluate as ev
+from host import package as hpackage
+from host import session as se
+from host import thresholds as th
 from host import train
 from host.firmware import use_firmware
 from host.flash import build_image, plant_package
 
 use_firmware()
-from core import config, myo, profiles  # noqa: E402
+from core import config, featspec, features, myo, profiles  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "tests" / "mp" / "bench_pipeline.py"
@@ -44,7 +54,7 @@ ALLOC_STEPS = 100  # control steps whose allocation is counted, each on a collec
 KEYS = (
     "heap", "mpy", "payloads", "frames",
     "frontend_us_per_payload", "intent_us_per_frame", "classify_us_per_frame",
-    "filter_us_per_frame",
+    "filter_us_per_frame", "donning_map_us_per_payload", "features",
     "framing_us_per_frame", "telemetry_pack_us", "link_send_us",
     "button_steps", "button_step_us", "button_step_max_us", "button_gc_us",
     "emg_steps", "emg_step_us", "emg_step_max_us", "emg_frames", "emg_frame_step_us",
@@ -121,7 +131,7 @@ def run_pipeline(image: Path, root: Path, payloads: Path, heap: str,
 def offline_opens(package: Path, split: demo.Split) -> tuple[int, int]:
     """(OPEN decisions, frames) of the same package and frames under CPython."""
     pkg = ev.load_package(package)
-    X = train.frames(split.test).X
+    X = train.frames(split.test, pkg.spec).X
     cmd = ev.offline_commands(pkg.score, pkg.manifest["open_index"], X, pkg.window,
                               pkg.l_open, pkg.l_close)
     return int(cmd.sum()), len(cmd)
@@ -135,35 +145,88 @@ def model_refusal(flash: Path) -> str | None:
     return refused[-1] if refused else None
 
 
-def run(session: str, profile: str, build: Path, trees: int, depth: int, seed: int,
-        repeat: int) -> dict:
+def worst_package(train_s: se.Session, profile: str, out: Path, seed: int) -> Path:
+    """The costliest package training may ship for the profile: the time-domain features
+    over the longest window cross-validation may choose, refreshed every frame, and a
+    forest grown to the profile's limits (trees, depth, nodes), trained on `train_s` with
+    thresholds cross-validated."""
+    from host import training
+    sp = featspec.spec(featspec.TD, max(training.RAW_WINDOWS), 2, features.DECIMATION)
+    lim = th.Limits.for_profile(profile)
+    streams = [ev.session_frames(train_s, spec=sp)]
+    tr = th.train(streams, lim, seed=seed, progress=False)
+    X = streams[0].X[streams[0].labelled]
+    y = streams[0].labels[streams[0].labelled].astype(np.int64)
+    pkg = export_forest(tr.model, out, model_id=f"{train_s.name}-worst-s{seed}",
+                        profile=profile, train_data=(X, y),
+                        extra_manifest=hpackage.manifest_extra(
+                            myo.EMG_RAW, tr.l_open, tr.l_close, spec=sp,
+                            reference=dn.means([train_s])))
+    return pkg.dir
+
+
+def chosen_package(train_s: se.Session, profile: str, out: Path, trees: int | None,
+                   depth: int | None, seed: int) -> Path:
+    """The package the workbench's training chooses for `train_s` (``trees`` pins the
+    forest, ``depth`` caps it), as `orthosis train` and `make replay` build it."""
+    from host import training
+    opts = training.Options(seed=seed)
+    if trees is not None:
+        opts = training.Options(**{**opts.__dict__, "trees": (trees,), "base_trees": trees})
+    lim = th.Limits.for_profile(profile)
+    if depth is not None:
+        lim = th.Limits(lim.trees, min(depth, lim.depth), lim.nodes)
+    tr = training.train([train_s], lim, opts, progress=False)
+    X = np.concatenate([s.X[s.labelled] for s in tr.streams])
+    y = np.concatenate([s.labels[s.labelled] for s in tr.streams]).astype(np.int64)
+    return export_forest(tr.model, out, model_id=f"{train_s.name}-s{seed}", profile=profile,
+                         train_data=(X, y),
+                         extra_manifest=hpackage.trained_extra(train_s.rec.emg_mode, tr)).dir
+
+
+def run(session: str, profile: str, build: Path, trees: int | None, depth: int | None,
+        seed: int, repeat: int, forest: str = "limits") -> dict:
     """The figures on every interpreter (unixport.interpreters(): the 32-bit frozen build
-    first), with the same forest, stream and heap."""
+    first), with the same package, stream and heap. forest: "limits", the costliest model
+    training may ship for the profile (worst_package); "cv", the one training chooses for
+    the session's first halves (chosen_package)."""
+    from host import evidence
     build.mkdir(parents=True, exist_ok=True)
     split = demo.split_session(demo.DATA / session)
+    train_s, test_s = evidence.within_split(demo.session_folder(session))
+    t0 = time.perf_counter()
+    if forest == "limits":
+        package = worst_package(train_s, profile, build / "package", seed)
+    else:
+        package = chosen_package(train_s, profile, build / "package", trees, depth, seed)
+    t_train = time.perf_counter() - t0
     payloads = build / "payloads.bin"
     n_payloads = write_payloads(split.test, payloads)
     runs = []
     for k, interp in enumerate(unixport.interpreters()):
-        runs.append(run_on(interp, build / ("" if k == 0 else f"{interp.bits}-bit"), session,
-                           profile, trees, depth, seed, repeat, split, payloads, n_payloads))
-    return {"profile": profile, "heap_size": HEAPS[profile], "runs": runs}
+        runs.append(run_on(interp, build / ("" if k == 0 else f"{interp.bits}-bit"), package,
+                           test_s, profile, seed, repeat, split, payloads, n_payloads))
+    manifest = json.loads((package / "manifest.json").read_text())
+    return {"profile": profile, "heap_size": HEAPS[profile], "train_s": round(t_train, 1),
+            "forest": {k: manifest[k] for k in ("n_estimators", "max_depth", "n_nodes",
+                                                "backend", "features")},
+            "runs": runs}
 
 
-def run_on(interp: unixport.Interpreter, build: Path, session: str, profile: str,
-           trees: int, depth: int, seed: int, repeat: int, split: demo.Split,
-           payloads: Path, n_payloads: int) -> dict:
+def run_on(interp: unixport.Interpreter, build: Path, package: Path, test_s: se.Session,
+           profile: str, seed: int, repeat: int, split: demo.Split, payloads: Path,
+           n_payloads: int) -> dict:
     heap = HEAPS[profile]
     budget = profiles.PROFILES[profile]["heap"]
 
-    # 3, 4: the demo end to end (train, export, image, HIL run) on the profile's heap
+    # 3, 4: the package flashed (image, signed install) and the session's second halves
+    # streamed through the HIL rig at the profile's heap
     t0 = time.perf_counter()
-    hil = demo.run(session, profile, build / "hil", trees, depth, seed, interp=interp)
+    hil = demo.replay(package, test_s, build / "hil", profile, seed, interp=interp)
     t_hil = time.perf_counter() - t0
-    package = build / "hil" / "package"
 
-    # 1, 2: the demo's package and the firmware as this interpreter runs it, the test
-    # stream, inside MicroPython
+    # 1, 2: the package and the firmware as this interpreter runs it, the test stream,
+    # inside MicroPython
     image = build_image("emu", build / "image-bench", march=unix_march(interp),
                         frozen=interp.frozen)
     root = stage_package(package, build / "root")
@@ -174,7 +237,8 @@ def run_on(interp: unixport.Interpreter, build: Path, session: str, profile: str
     t_mp = time.perf_counter() - t0
     opens, frames = offline_opens(package, split)
 
-    frame_us = mp["intent_us_per_frame"] + 2 * mp["frontend_us_per_payload"]
+    frame_us = (mp["intent_us_per_frame"] + 2 * mp["frontend_us_per_payload"]
+                + 2 * mp["donning_map_us_per_payload"])
     period_us = 1e6 / config.DEFAULTS["control_hz"]
     frame_period_us = 1e6 / FRAME_HZ
     return {
@@ -182,7 +246,7 @@ def run_on(interp: unixport.Interpreter, build: Path, session: str, profile: str
         "bits": interp.bits,
         "profile": profile,
         "heap_size": heap,
-        "model": hil["session"],
+        "model": hil["model"],
         "model_bytes": hil["model_bytes"],
         "backend": hil["backend"],
         "micropython": subprocess.run([str(interp.path), "-c", "import sys; print(sys.version)"],
@@ -197,6 +261,8 @@ def run_on(interp: unixport.Interpreter, build: Path, session: str, profile: str
             "filter_us_per_frame": mp["filter_us_per_frame"],
             "frame_total_us": frame_us,
             "intent_alloc_b_per_frame": mp["intent_alloc_b_per_frame"],
+            "donning_map_us_per_payload": mp["donning_map_us_per_payload"],
+            "features": int(mp["features"]),
             "framing_us_per_frame": mp["framing_us_per_frame"],
             "telemetry_pack_us": mp["telemetry_pack_us"],
             "link_send_us": mp["link_send_us"],
@@ -210,6 +276,7 @@ def run_on(interp: unixport.Interpreter, build: Path, session: str, profile: str
             "speed_x": hil["speed_x"], "speed_cpu_x": hil["speed_cpu_x"],
             "cpu_s": hil["cpu_s"], "session_s": hil["test_s"],
             "accuracy": hil["accuracy"], "offline_agreement": hil["offline_agreement"],
+            "frame_for_frame": hil["frame_for_frame"],
         },
         "ratios": {
             "frame_share": frame_us / frame_period_us,
@@ -244,6 +311,7 @@ def _column(r: dict) -> list[str | None]:
     return [
         None,
         f"{p['frontend_us_per_payload']:.1f}",
+        f"{p['donning_map_us_per_payload']:.1f}",
         f"{p['intent_us_per_frame']:.1f}",
         f"{p['classify_us_per_frame']:.1f}",
         f"{p['filter_us_per_frame']:.1f}",
@@ -268,6 +336,7 @@ def _column(r: dict) -> list[str | None]:
         f"{_num(h['speed_cpu_x'], '.1f')} "
         f"({h['cpu_s']['rig']:.2f} + {h['cpu_s']['firmware']:.2f} s)",
         "refused" if h["model_refused"] else f"{100 * h['accuracy']:.1f} %",
+        "every frame" if all(h["frame_for_frame"].values()) else "NO",
     ]
 
 
@@ -275,14 +344,20 @@ def table(r: dict) -> str:
     runs = r["runs"]
     first = runs[0]
     p = first["pipeline"]
+    f = r["forest"]
+    sp = f["features"]
     rows = [
         (f"pipeline (-X heapsize={r['heap_size']}, {p['frames']} frames, best of "
-         f"{p['repeat']}; model: {first['backend']})", ""),
-        ("  front end: decode_raw + 2x RawEnvelope.push", "us/notification"),
+         f"{p['repeat']}; model: {f['n_estimators']} trees, depth {f['max_depth']}, "
+         f"{f['n_nodes']} nodes, {first['backend']}; features {sp.get('kind', 'envelope')} "
+         f"x{p['features']}, window {sp.get('window', sp.get('envelope_window'))}, step "
+         f"{sp.get('step')})", ""),
+        ("  front end: decode_raw + 2x the package's features.push", "us/notification"),
+        ("  donning map: decode_raw + 2x ChannelMap.apply", "us/notification"),
         ("  Intent.step (classifier + median + thresholds)", "us/frame"),
         ("    of which classifier (Classifier.p_open)", "us/frame"),
         ("    of which median filter + thresholds", "us/frame"),
-        ("  per frame total (Intent.step + 2 notifications)", "us/frame"),
+        ("  per frame total (Intent.step + 2 notifications + their map)", "us/frame"),
         ("  Intent.step allocation", "B/frame"),
         ("  telemetry framing: Telemetry.pack + Link.send", "us/frame"),
         ("    of which Telemetry.pack", "us/frame"),
@@ -302,6 +377,7 @@ def table(r: dict) -> str:
         ("  emulator speed (wall clock: the machine's load counts)", "x real time"),
         ("  ... on the CPU time it took (rig + firmware)", "x real time (s)"),
         ("  model in the HIL firmware (accuracy)", ""),
+        ("  HIL commands and probabilities = offline evaluation", ""),
     ]
     cols = [_column(x) for x in runs]
     heads = [("32-bit (device)" if x["bits"] == 32 else f"{x['bits']}-bit (labelled)")
@@ -349,13 +425,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--session", default="12345-1", help="myo-readings session folder")
     ap.add_argument("--profile", default="esp32s3", choices=sorted(profiles.PROFILES))
     ap.add_argument("--build", type=Path, default=Path("build/bench"))
-    ap.add_argument("--trees", type=int, default=10)
-    ap.add_argument("--depth", type=int, default=8)
+    ap.add_argument("--forest", choices=["limits", "cv"], default="limits",
+                    help="limits: the costliest model training may ship for the profile "
+                         "(default); cv: the one training chooses for the session")
+    ap.add_argument("--trees", type=int, help="with --forest cv: pin the trees")
+    ap.add_argument("--depth", type=int, help="with --forest cv: cap the depth")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeat", type=int, default=3, help="passes over the test frames")
     args = ap.parse_args(argv)
     r = run(args.session, args.profile, args.build, args.trees, args.depth, args.seed,
-            args.repeat)
+            args.repeat, args.forest)
     print(table(r))
     (args.build / "bench.json").write_text(json.dumps(r, indent=1))
     print(f"wrote {args.build / 'bench.json'}")

@@ -18,7 +18,7 @@ from typing import Any
 from host.firmware import use_firmware
 
 use_firmware()
-from core import auth, config, features, modelpkg, myo  # noqa: E402
+from core import auth, config, featspec, modelpkg, myo  # noqa: E402
 
 
 class PackageError(ValueError):
@@ -28,17 +28,39 @@ FRAME_HZ = 50  # host.evaluate.FRAME_HZ (kept here: evaluate loads the scoring c
 
 
 def manifest_extra(emg_mode: int, l_open: int, l_close: int,
-                   training: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Feature spec, control parameters and provenance the package carries to the device."""
+                   training: dict[str, Any] | None = None, *,
+                   spec: dict[str, Any] | None = None, reference: list | None = None,
+                   donning: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Feature spec, control parameters and provenance the package carries to the device:
+    the features the model was trained on (``spec``, core.featspec; default the paper's
+    for the mode), the training donning's calibration figures and how the device
+    calibrates against them (core.donning). All of it sits in the manifest, so the
+    package's signature covers it."""
+    sp = dict(spec) if spec is not None else featspec.spec(featspec.default_kind(emg_mode))
+    if sp.get("emg_mode") != emg_mode:
+        raise PackageError(f"feature spec for EMG mode {sp.get('emg_mode')}, training data "
+                           f"is mode {emg_mode:#04x}")
     extra: dict[str, Any] = {
-        "features": {"emg_mode": emg_mode, "rate_hz": FRAME_HZ,
-                     "channels": list(range(features.CHANNELS)),
-                     "envelope_window": features.DEFAULT_WINDOW},
+        "features": sp,
         "l_open": int(l_open), "l_close": int(l_close),
         "median_window_s": config.DEFAULTS["median_window_s"],
     }
+    if reference is not None:
+        extra["donning_reference"] = [None if r is None else [int(v) for v in r]
+                                      for r in reference]
+        extra["donning"] = dict(donning or {"gains": "channel", "rotate": True})
     if training is not None:
         extra["training"] = training
+    return extra
+
+
+def trained_extra(emg_mode: int, tr: Any, training: dict[str, Any] | None = None
+                  ) -> dict[str, Any]:
+    """manifest_extra for a host.training result: its spec, donning reference and
+    options, thresholds and median filter."""
+    extra = manifest_extra(emg_mode, tr.l_open, tr.l_close, training, spec=tr.spec,
+                           reference=tr.reference, donning=tr.donning or None)
+    extra["median_window_s"] = float(tr.median_window_s)
     return extra
 
 

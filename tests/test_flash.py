@@ -194,7 +194,13 @@ def _load(flash: Path):
     (lambda m: m["features"].update(emg_mode=1), "EMG mode 1, device runs 3"),
     (lambda m: m["features"].update(rate_hz=100), "100 Hz frames"),
     (lambda m: m["features"].update(channels=[7, 6, 5, 4, 3, 2, 1, 0]), "channel order"),
-    (lambda m: m["features"].update(envelope_window=30), "30-sample envelope"),
+    (lambda m: m["features"].update(envelope_window=30), "envelope_window 30 differ"),
+    (lambda m: m["features"].update(version=1), "feature definitions v1, device has v2"),
+    (lambda m: m["features"].update(kind="wavelet"), "unknown feature kind 'wavelet'"),
+    (lambda m: m["features"].update(kind="td", deadband=2, n_features=32),
+     "td makes 32 features, model wants 8|model wants 8 features, device makes 32"),
+    (lambda m: m["features"].update(window=300, envelope_window=300), "4..255 samples"),
+    (lambda m: m.update(donning_reference=[[1] * 8, [2] * 7, None]), "open means"),
     (lambda m: m.update(backend="tflite"), "unknown model backend"),
     (lambda m: m["self_test"]["p1"].__setitem__(0, 0.25 + m["self_test"]["p1"][0] / 2),
      "self-test gave"),
@@ -202,6 +208,20 @@ def _load(flash: Path):
 def test_package_refused(flashed, change, reason) -> None:
     _edit(flashed, change)
     with pytest.raises(modelpkg.ModelError, match=reason):
+        _load(flashed)
+
+
+@pytest.mark.parametrize("change", [
+    lambda m: m["features"].update(window=24, envelope_window=24),
+    lambda m: m.update(donning_reference=[[0] * 8, [9] * 8, [9] * 8]),
+    lambda m: m.update(donning={"gains": "channel", "rotate": False}),
+])
+def test_feature_spec_and_donning_data_are_covered_by_the_signature(flashed, change) -> None:
+    """The features the device computes and the donning reference it calibrates against
+    are manifest fields: changed by anyone without the key, the package is refused."""
+    _load(flashed)
+    _edit(flashed, change, sign=False)
+    with pytest.raises(modelpkg.ModelError, match="package signature invalid"):
         _load(flashed)
 
 

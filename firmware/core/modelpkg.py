@@ -5,17 +5,21 @@
     package.old/    the previous package, only while an update is being made current
 
 `load(root, emg_mode, hmac)` returns (score, manifest), `score(features)` giving the two
-class probabilities. Any problem (no package, truncated or corrupt file, unknown format, a
-feature spec the running device does not produce, a model that fails its self-test)
-raises ModelError with a reason; the caller records a MODEL fault and runs button-only.
+class probabilities and manifest["extractor"] the feature extractor the package's spec
+asks for. Any problem (no package, truncated or corrupt file, unknown format, a feature
+spec the device cannot compute from its EMG mode -- another mode, kind, definitions
+version, rate, channel order, feature count or window --, bad donning reference figures,
+a model that fails its self-test) raises ModelError with a reason; the caller records a
+MODEL fault and runs button-only.
 
 Only the clinic's packages run. `manifest.sig` holds HMAC-SHA256 (truncated to 16 bytes,
 hex) under the device's own secret of `manifest.json`'s exact bytes, checked before the
-JSON is even parsed: every field (class order, thresholds, feature spec, backend, counter)
-and, through their sizes and sha256, every file is authenticated. The folder may hold
-nothing but the listed files, the manifest and its signature; names are plain (no path,
-no leading dot) and end in .mpy or .bin, so no source file can sit where the model is
-imported from. `package_counter` must not be below the highest one this device has run
+JSON is even parsed: every field (class order, thresholds, feature spec, donning
+reference and what the donning calibration corrects, backend, counter) and, through
+their sizes and sha256, every file is authenticated. The folder may hold nothing but the
+listed files, the manifest and its signature; names are plain (no path, no leading dot)
+and end in .mpy or .bin, so no source file can sit where the model is imported from.
+`package_counter` must not be below the highest one this device has run
 (`package.counter`, written atomically once a package passed its self-test): an older
 package, however genuine, is refused.
 
@@ -33,7 +37,7 @@ import sys
 
 from micropython import const
 
-from core import atomic, auth, config
+from core import atomic, auth, config, donning, featspec
 from core.config import _join
 
 PACKAGE_DIR = "package"
@@ -52,8 +56,7 @@ BACKENDS = {"m2cgen": "model.mpy", "compact": "forest.bin", "native": "model.mpy
 # MP_NATIVE_ARCH_* (py/persistentcode.h): sys.implementation._mpy >> 10 names the CPU a
 # native module must be built for
 ARCHS = {1: "x86", 2: "x64", 9: "xtensa", 10: "xtensawin", 11: "rv32imc", 12: "rv64imc"}
-FRAME_HZ = 50
-N_FEATURES = 8
+FRAME_HZ = featspec.FRAME_HZ  # every feature spec's frame rate (core.features)
 SELF_TEST_TOL = 1e-4  # single-precision ports and m2cgen's 1/n average stay far inside
 
 
@@ -174,24 +177,21 @@ def verify(folder, hmac):
 
 
 def check_spec(manifest, emg_mode, envelope_window):
-    """The features the model was trained on must be the ones this device computes."""
+    """The features the model was trained on must be ones this device computes from the
+    EMG mode it runs (core.featspec.from_spec says why not). A spec without a `kind`
+    (packages from before feature kinds) is the paper's envelope of the device's own
+    configured window, as it was then. Returns the extractor."""
     spec = manifest.get("features")
-    if not isinstance(spec, dict):
-        raise ModelError("manifest has no feature spec")
-    if spec.get("emg_mode") != emg_mode:
-        raise ModelError("model wants EMG mode %r, device runs %r" % (
-            spec.get("emg_mode"), emg_mode))
-    if spec.get("rate_hz") != FRAME_HZ:
-        raise ModelError("model wants %r Hz frames, device makes %d" % (
-            spec.get("rate_hz"), FRAME_HZ))
-    if spec.get("channels") != list(range(N_FEATURES)):
-        raise ModelError("model wants channel order %r" % (spec.get("channels"),))
-    if manifest.get("n_features") != N_FEATURES:
-        raise ModelError("model wants %r features, device makes %d" % (
-            manifest.get("n_features"), N_FEATURES))
-    if emg_mode == 0x03 and spec.get("envelope_window") != envelope_window:
+    try:
+        ex = featspec.from_spec(spec, emg_mode)
+    except ValueError as e:
+        raise ModelError(str(e))
+    if "kind" not in spec and emg_mode == featspec.EMG_RAW and ex.window != envelope_window:
         raise ModelError("model wants a %r-sample envelope, device uses %r" % (
-            spec.get("envelope_window"), envelope_window))
+            ex.window, envelope_window))
+    if manifest.get("n_features") != ex.n_features:
+        raise ModelError("model wants %r features, device makes %d" % (
+            manifest.get("n_features"), ex.n_features))
     if manifest.get("classes") != [0, 1] or manifest.get("open_index") not in (0, 1):
         raise ModelError("model classes %r / open_index %r" % (
             manifest.get("classes"), manifest.get("open_index")))
@@ -202,6 +202,13 @@ def check_spec(manifest, emg_mode, envelope_window):
     w = manifest.get("median_window_s")
     if not isinstance(w, (int, float)) or not 0 < w <= 10:
         raise ModelError("median_window_s %r out of range" % (w,))
+    ref = manifest.get("donning_reference")
+    if ref is not None:
+        try:
+            donning.check_means(ref, "donning_reference")
+        except ValueError as e:
+            raise ModelError(str(e))
+    return ex
 
 
 def _import_model(folder):
@@ -313,9 +320,12 @@ def check_rollback(root, manifest):
 
 
 def load(root, emg_mode, hmac, envelope_window=None, device_id=None):
-    """Returns (score, manifest). hmac: the device key's (core.auth.Hmac; None when not
-    provisioned: nothing loads). envelope_window: the device's (default: its config).
-    device_id: this device's, hex: the signed manifest must name it (check_device)."""
+    """Returns (score, manifest); manifest["extractor"] is the feature extractor its spec
+    asks for (core.features), built and checked here. hmac: the device key's
+    (core.auth.Hmac; None when not provisioned: nothing loads). envelope_window: the
+    device's (default: its config), which a package from before feature kinds must match
+    (check_spec). device_id: this device's, hex: the signed manifest must name it
+    (check_device)."""
     folder = current_folder(root)
     manifest = verify(folder, hmac)
     check_device(manifest, device_id)
@@ -323,7 +333,7 @@ def load(root, emg_mode, hmac, envelope_window=None, device_id=None):
     if envelope_window is None:
         envelope_window = config.load(root)[0]["envelope_window"]
     try:  # a signed manifest can still be wrong (a host bug): its fields' types, say
-        check_spec(manifest, emg_mode, envelope_window)
+        ex = check_spec(manifest, emg_mode, envelope_window)
         n = manifest["n_features"]
         if manifest["backend"] == "compact":
             score = _load_compact(folder, n)
@@ -336,6 +346,7 @@ def load(root, emg_mode, hmac, envelope_window=None, device_id=None):
         raise ModelError("manifest field of the wrong type: %r" % (e,))
     if c > installed_counter(root):  # raises OSError (-> refused) if the flash will not
         atomic.write(_join(root, COUNTER_FILE), str(c).encode())
+    manifest["extractor"] = ex
     return score, manifest
 
 

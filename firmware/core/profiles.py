@@ -13,12 +13,16 @@
 # m2cgen import needs. esp32: 12 KB is every compact forest of the "forest" limits with
 # room, and keeps m2cgen out: its per-frame garbage has no room beside the app in 96 KiB.
 # "forest": the largest random forest the host trains for the board (trees, depth per
-# tree, nodes over the whole forest), sized so that m2cgen's backend fits "model_ram"
-# (tests/test_thresholds.py): esp32s3 the demo's 10 x 8; esp32 a token forest, as its
-# real models (the demo's 10 x 8 and up to 30 x 8) go through the compact backend.
+# tree, nodes over the whole forest); training chooses the size inside these limits by
+# cross-validation (host/training.py) and export picks the backend (m2cgen where it fits
+# "model_ram", the compact forest past it; tests/test_thresholds.py grows a forest to the
+# limits and boots it at the profile's heap). esp32s3 (issue 10): sized for the compact
+# backend, 64 trees, depth 16, 5000 nodes (~4.3 B per node by the figures above: ~21 KB,
+# a third of model_ram); esp32 a token forest, as its real models (the demo's 10 x 8 and
+# up to 30 x 8) go through the compact backend.
 PROFILES = {
     "esp32s3": {"heap": 192 * 1024, "flash": 512 * 1024, "model_ram": 64 * 1024,
-                "forest": {"trees": 10, "depth": 8, "nodes": 800}},
+                "forest": {"trees": 64, "depth": 16, "nodes": 5000}},
     "esp32": {"heap": 96 * 1024, "flash": 256 * 1024, "model_ram": 12 * 1024,
               "forest": {"trees": 2, "depth": 4, "nodes": 62}},
 }

@@ -49,7 +49,10 @@ RANGES: dict = {
     "home_duty": (200, 1000),
     "home_still_ms": (50, 2000),
     "home_timeout_ms": (1000, 20000),
+    "donning_shift": (0, 7),  # electrodes round the forearm (core.donning)
 }
+DONNING_GAIN = (64, 1024)  # 1/256: 1/4..4, core.donning.GAIN_MIN..GAIN_MAX
+MODEL_ID_MAX = 128  # the package model ids host.cli and hil.demo make are shorter
 
 REQUIRED = ("stroke_mm", "loadcell_counts_per_n")  # per device: never a nominal value
 
@@ -115,6 +118,12 @@ def _check(k, v):
     if r is None:
         if k == "myo_address" and v and (len(str(v)) != 12 or not _hex(str(v))):
             return v, "must be 12 hex digits or empty"
+        if k == "donning_gains" and isinstance(v, list) and v:
+            lo, hi = DONNING_GAIN
+            if len(v) != 8 or any(type(g) is not int or not lo <= g <= hi for g in v):
+                return v, "must be empty or 8 integers within %d..%d" % DONNING_GAIN
+        if k == "donning_model" and isinstance(v, str) and len(v) > MODEL_ID_MAX:
+            return v, "must be at most %d characters" % MODEL_ID_MAX
         return v, None
     if want is str or k == "emg_mode":
         if v not in r:

@@ -49,6 +49,7 @@ REVIEWED = {
     "home_duty": (200, 1000),
     "home_still_ms": (50, 2000),
     "home_timeout_ms": (1000, 20000),
+    "donning_shift": (0, 7),  # issue 10: the 8 electrodes round the forearm
 }
 
 
