@@ -425,11 +425,12 @@ def test_a_loop_that_ends_by_an_exception_leaves_the_motor_off_and_the_clutch_op
 def test_a_flooded_usb_port_costs_a_step_only_its_budget():
     from core import app as app_module
 
+    n = 8 * 1024  # a host that wrote 8 KiB of garbage at once
+    garbage = bytes(n)  # before the app: one block a fragmented 192 KiB heap may not hold
     b = FakeBoard(_root("flood"))
     app = App(b, cfg(mode="button"))
     app.run(until=10)
-    n = 8 * 1024  # a host that wrote 8 KiB of garbage at once
-    b.rx = bytes(n)
+    b.rx = garbage
     app.run(until=11)
     assert len(b.rx) == n - app_module.RX_BUDGET
     app.run(until=20)
