@@ -26,9 +26,11 @@ def run_case(module: str, name: str) -> None:
     getattr(importlib.import_module(module), name)()
 
 
-def run_micropython(module: str, tmp: Path, heap: str = "192K") -> subprocess.CompletedProcess:
+def run_micropython(module: str, tmp: Path, heap: str = "192K",
+                    firmware_dir: Path | None = None) -> subprocess.CompletedProcess:
     env = dict(os.environ)
-    env["MICROPYPATH"] = os.pathsep.join([str(ROOT / "firmware"), str(MP_DIR)])
+    env["MICROPYPATH"] = os.pathsep.join([str(firmware_dir or ROOT / "firmware"),
+                                          str(MP_DIR)])
     env["ORTHO_TMP"] = str(tmp)
     return subprocess.run(
         [str(MICROPYTHON), "-X", f"heapsize={heap}", str(MP_DIR / "run.py"), module],

@@ -37,17 +37,17 @@ def _table():
 TABLE = _table()
 
 def _fast():
-    """(viper crc16, viper cobs) on MicroPython where the image has them, else Nones."""
+    """(viper crc16, viper encode) on MicroPython where the image has them, else Nones."""
     if sys.implementation.name != "micropython":
         return None, None
     try:
-        from core.frames_viper import cobs, crc16
+        from core.frames_viper import crc16, encoder
     except Exception:  # not in this image, or native code for another architecture
         return None, None
-    return crc16, cobs
+    return crc16, encoder(TABLE)
 
 
-_crc_fast, _cobs_fast = _fast()
+_crc_fast, _encode_fast = _fast()
 _crc_hqx = getattr(binascii, "crc_hqx", None)  # CPython's; MicroPython has none
 
 
@@ -64,13 +64,10 @@ def crc16(buf, n, crc=0xFFFF):
 
 
 # heap-locked in tests/mp/frames_cases.py
-def encode(body, n, out):
-    """Frame body[:n] into out; returns the wire length including the delimiter."""
+def _encode(body, n, out):
     if n > MAX_BODY:
         raise ValueError("frame body too long")
     crc = crc16(body, n)
-    if _cobs_fast is not None:
-        return _cobs_fast(body, n, crc, out)
     code_at = 0
     code = 1
     w = 1
@@ -93,6 +90,11 @@ def encode(body, n, out):
     out[code_at] = code
     out[w] = 0
     return w + 1
+
+
+# encode(body, n, out): frame body[:n] into out; returns the wire length including the
+# delimiter. The viper encoder where there is one, so a frame is a single native call.
+encode = _encode if _encode_fast is None else _encode_fast
 
 
 class Decoder:

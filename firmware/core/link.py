@@ -79,6 +79,7 @@ MODEL_INFO_KEYS = ("model_id", "format", "l_open", "l_close", "median_window_s",
 SECRET_FILE = "secret.bin"
 _HEAD = const(2)
 _AUTH_OVERHEAD = const(20)  # u32 counter + auth.MAC_LEN
+_MAX_PAYLOAD = frames.MAX_BODY - _HEAD
 
 
 class Auth:
@@ -173,6 +174,7 @@ class Link:
         self.authed = usb  # this transport's host has proved the key (USB: physical access)
         self.decoder = frames.Decoder()
         self._tx = bytearray(frames.MAX_BODY)
+        self._tx[0] = VERSION  # every body's first byte: send writes only what follows
         self._wire = bytearray(frames.MAX_WIRE + 1)
         # a view of the wire buffer per periodic message type (a frame's wire length
         # depends only on its body's, one COBS block): their frames make no new object
@@ -220,16 +222,15 @@ class Link:
             self.auth.malformed += 1
             self.nak(typ, R_MALFORMED)
 
-    # heap-locked in tests/mp/alloc_cases.py (a telemetry-sized payload)
+    # heap-locked in tests/mp/alloc_cases.py and tests/mp/telemetry_cases.py
     def send(self, typ, payload):
         """Frame and write one message (a payload beyond one frame is cut). Returns the
         wire bytes, valid until the next send: another transport may write them too."""
         n = len(payload)
-        if n > frames.MAX_BODY - _HEAD:
-            n = frames.MAX_BODY - _HEAD
+        if n > _MAX_PAYLOAD:
+            n = _MAX_PAYLOAD
             payload = payload[:n]
         tx = self._tx
-        tx[0] = VERSION
         tx[1] = typ
         tx[_HEAD:_HEAD + n] = payload
         w = frames.encode(tx, _HEAD + n, self._wire)

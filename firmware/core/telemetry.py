@@ -8,15 +8,46 @@
 
 The control step keeps position and force in the sensors' counts (core.tendon,
 core.safety); `pack` scales them to the record's units with integers only (truncated
-towards zero), so a frame's record allocates nothing.
+towards zero), so a frame's record allocates nothing. The features go in through
+core.telemetry_viper where the image has it: eight clamps and eight more arguments to
+struct cost as much as the rest of the record.
 """
 import struct
+import sys
 
 from micropython import const
 
-FORMAT = "<IIHHBBHhhhHH8H"
+_HEAD = "<IIHHBBHhhhHH"  # everything before the features
+FORMAT = _HEAD + "8H"
 SIZE = struct.calcsize(FORMAT)
+_FEATURES_AT = struct.calcsize(_HEAD)
 _SHIFT = const(14)  # fixed point of the position scale
+
+
+# heap-locked in tests/mp/telemetry_cases.py (the path of an image without native code)
+def _features(buf, at, f):
+    """f[0..7] as little-endian u16 at buf[at:], each clamped to 0..65535."""
+    for i in range(8):
+        v = f[i]
+        v = 0 if v < 0 else (65535 if v > 65535 else v)
+        buf[at] = v & 0xFF
+        buf[at + 1] = v >> 8
+        at += 2
+
+
+def _fast():
+    """core.telemetry_viper.features on MicroPython where the image has it, else None."""
+    if sys.implementation.name != "micropython":
+        return None
+    try:
+        from core.telemetry_viper import features
+    except Exception:  # not in this image, or native code for another architecture
+        return None
+    return features
+
+
+_features_fast = _fast()
+_put_features = _features if _features_fast is None else _features_fast
 
 
 class Telemetry:
@@ -25,29 +56,23 @@ class Telemetry:
         self._x_scale = round(100 * (1 << _SHIFT) / counts_per_mm)  # 0.01 mm per count
         self._cpn = round(counts_per_n)  # whole counts per N: 0.1 N needs no finer
 
-    # heap-locked in tests/mp/alloc_cases.py
+    # heap-locked in tests/mp/telemetry_cases.py and tests/mp/alloc_cases.py
     def pack(self, t, frame, p_open, p_open2, command, mode, active, x_counts, force_counts,
              duty, rejects, corrupt, f):
         xq = x_counts * self._x_scale
         x = xq >> _SHIFT if xq >= 0 else -(-xq >> _SHIFT)
         fq = force_counts * 10
         force = fq // self._cpn if fq >= 0 else -(-fq // self._cpn)
+        buf = self.buf
         struct.pack_into(
-            FORMAT, self.buf, 0, t, frame, p_open, p_open2, command, mode, active,
-            _i16(x), _i16(force), duty, rejects & 0xFFFF, corrupt & 0xFFFF,
-            _u16(f[0]), _u16(f[1]), _u16(f[2]), _u16(f[3]),
-            _u16(f[4]), _u16(f[5]), _u16(f[6]), _u16(f[7]),
+            _HEAD, buf, 0, t, frame, p_open, p_open2, command, mode, active,
+            -32768 if x < -32768 else (32767 if x > 32767 else x),
+            -32768 if force < -32768 else (32767 if force > 32767 else force),
+            duty, rejects & 0xFFFF, corrupt & 0xFFFF,
         )
-        return self.buf
+        _put_features(buf, _FEATURES_AT, f)
+        return buf
 
 
 def unpack(rec):
     return struct.unpack(FORMAT, rec)
-
-
-def _i16(v):
-    return -32768 if v < -32768 else (32767 if v > 32767 else v)
-
-
-def _u16(v):
-    return 0 if v < 0 else (65535 if v > 65535 else v)

@@ -24,14 +24,16 @@ class TxRing:
     def used(self):
         return (self._w - self._r) % (2 * self.size)
 
+    # heap-locked in tests/mp/telemetry_cases.py (through core.link.Link.send)
     def put(self, data):
         n = len(data)
         size = self.size
-        if n > size - self.used():
+        w = self._w
+        if n > size - (w - self._r) % (2 * size):  # used() inline: a call costs more than the copy
             self.dropped += 1
             return 0
         buf = self._buf
-        i = self._w % size
+        i = w % size
         if i + n <= size:
             buf[i:i + n] = data  # one memcpy, no slice of the source
         else:  # wraps: rare, two copies
@@ -39,7 +41,7 @@ class TxRing:
             mv = memoryview(data)
             buf[i:size] = mv[:first]
             buf[0:n - first] = mv[first:]
-        self._w = (self._w + n) % (2 * size)
+        self._w = (w + n) % (2 * size)
         return n
 
     def chunks(self, limit):

@@ -215,21 +215,3 @@ def _emg_locked(model, mode, rest, effort, every):
     rec = telemetry.unpack(bytes(d.body[2:n]))
     assert rec[1] == app.frames and rec[4] == intent.OPEN
     assert abs(rec[7] - b.x * 100) <= 31, (rec, b.x)  # 0.01 mm, two periods ago at most
-
-
-def test_telemetry_pack_scales_without_allocating():
-    from core import telemetry
-
-    tel = telemetry.Telemetry(200.535, 21894.0)
-    f = array("l", [1, 2, 3, 70000, -5, 6, 7, 8])
-    micropython.heap_lock()
-    try:
-        rec = tel.pack(123, 4, 500, 1000, 1, 0, 0x11, 4011, 1642050, -300, 70000, 2, f)
-    finally:
-        micropython.heap_unlock()
-    got = telemetry.unpack(rec)
-    assert got[:7] == (123, 4, 500, 1000, 1, 0, 0x11)
-    assert got[7] == 2000 and got[8] == 750 and got[9] == -300  # 20.00 mm, 75.0 N
-    assert got[10] == 70000 & 0xFFFF and got[15] == 65535 and got[16] == 0
-    got = telemetry.unpack(tel.pack(0, 0, 0, 0, 0, 0, 0, -4011, -2190, 0, 0, 0, f))
-    assert got[7] == -2000 and got[8] == -1  # truncated towards zero, like int()

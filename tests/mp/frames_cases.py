@@ -1,5 +1,7 @@
 """Host-link framing on both interpreters: round trips, corruption, resync, and a
 decoder that allocates nothing while it eats garbage (heap locked under MicroPython)."""
+import sys
+
 import micropython
 from fakeboard import LCG, raises
 
@@ -114,18 +116,65 @@ def test_encode_is_cobs_of_body_and_crc():
         assert _wire(body) == want, n
 
 
+def _native(module):
+    """True where core.frames and core.telemetry must pick a viper module up: MicroPython,
+    and the module in the image (a failed pick-up would only show as a slower frame)."""
+    if sys.implementation.name != "micropython":
+        return False
+    try:
+        __import__(module)
+    except ImportError:
+        return False  # an image without native code (tests/test_core_cases.py runs one)
+    return True
+
+
+def _encoders():
+    """Every encode this interpreter has: the bytecode one, and the viper one."""
+    if _native("core.frames_viper"):
+        assert frames._encode_fast is not None and frames.encode is frames._encode_fast
+        return (frames._encode, frames._encode_fast)
+    assert frames.encode is frames._encode
+    return (frames._encode,)
+
+
 def test_encode_allocates_nothing():
     body = bytearray(range(1, 45))  # a telemetry-sized record
     body[3] = body[20] = 0
     out = bytearray(frames.MAX_WIRE + 1)
-    want = frames.encode(body, len(body), out)
-    micropython.heap_lock()
-    try:
-        for _ in range(20):
-            n = frames.encode(body, len(body), out)
-    finally:
-        micropython.heap_unlock()
-    assert n == want
+    for encode in _encoders():
+        want = encode(body, len(body), out)
+        micropython.heap_lock()
+        try:
+            for _ in range(20):
+                n = encode(body, len(body), out)
+        finally:
+            micropython.heap_unlock()
+        assert n == want
+
+
+def test_the_viper_encoder_frames_every_body_as_the_bytecode_one():
+    # one fused pass (CRC while stuffing) against crc16 then COBS: every length, zeros
+    # anywhere (runs, first, last), and a body that is a prefix of a longer buffer, as
+    # core.link.Link.send hands its message buffer over
+    rng = LCG(21)
+    encoders = _encoders()
+    outs = [bytearray(frames.MAX_WIRE + 1) for _ in encoders]
+    bodies = [bytes(frames.MAX_BODY), bytes([0xFF]) * frames.MAX_BODY, b"\x00\x01\x00"]
+    for n in range(frames.MAX_BODY + 1):
+        bodies.append(bytes(rng.next(256) if rng.next(3) else 0 for _ in range(n)))
+    for body in bodies:
+        for n in {len(body), len(body) // 2}:
+            buf = bytearray(body) + b"\x5a" * 7  # bytes past n must not reach the wire
+            want = _cobs_reference(body[:n] + bytes(_le(_crc_bitwise(body, n))))
+            for encode, out in zip(encoders, outs):
+                w = encode(buf, n, out)
+                assert bytes(out[:w]) == want, (encode, n)
+    for encode in encoders:
+        raises(ValueError, encode, bytes(251), 251, bytearray(300))
+
+
+def _le(crc):
+    return (crc & 0xFF, crc >> 8)
 
 
 def test_feed_returns_exactly_minus_one_unless_a_frame_is_complete():

@@ -316,14 +316,15 @@ def _wire(body):
 
 
 def test_encode_without_the_viper_helper_and_its_size_limit():
-    fast = frames._cobs_fast
-    frames._cobs_fast = None
+    fast = frames.encode
+    frames.encode = frames._encode
     try:
         assert _wire(b"") == b"\x03\xff\xff\x00"  # CRC 0xFFFF of nothing, one block
         for body in (b"\x11", b"\x00", b"\x00\x00", bytes(range(1, 200)), bytes(250)):
             assert _wire(body) == _wire_ref(body), body
+        raises(ValueError, frames.encode, bytes(251), 251, bytearray(300))
     finally:
-        frames._cobs_fast = fast
+        frames.encode = fast
     raises(ValueError, frames.encode, bytes(251), 251, bytearray(300))
     assert len(_wire(bytes(range(1, 251)))) == 254  # 250 nonzero: 1 code, 252, delimiter
     assert (frames.MAX_BODY, frames.MAX_WIRE) == (250, 254)
