@@ -168,8 +168,10 @@ class FakeBoard:
         if not self.rx:
             return 0
         n = min(len(buf), len(self.rx))
-        buf[:n] = self.rx[:n]
-        self.rx = self.rx[n:]
+        mv = memoryview(self.rx)
+        buf[:n] = mv[:n]
+        rest = mv[n:]  # a flood's kilobytes stay where they are: no copy a step
+        self.rx = rest if len(rest) > 1024 else bytes(rest)
         return n
 
     def attach(self, app, up=True):
