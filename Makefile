@@ -101,7 +101,8 @@ attacks: setup
 
 # hours of emulated wear (SOAK_H, default 4; SOAK_H=24 for a day) with the cost model on
 soak: setup
-	$(PY) -m hil.soak --hours $(SOAK_H) --cost $(COST) --out $(BUILD)/soak
+	$(PY) -m hil.soak --hours $(SOAK_H) --cost $(COST) --out $(BUILD)/soak \
+		$(if $(SOAK_PACKAGE),--package $(SOAK_PACKAGE))
 
 bench: setup
 	$(PY) -m hil.bench --profile $(PROFILE) --build $(BUILD)/bench

@@ -1,9 +1,10 @@
 """Soak: hours of emulated wear with the cost model on, and what a long run must keep.
 
-    python -m hil.soak [--hours 4] [--cost 62] [--out build/soak]
+    python -m hil.soak [--hours 4] [--cost 62] [--out build/soak] [--package shipped]
 
-The firmware runs EMG control from a replayed recording looped for `hours` of device
-time (the hand opening and closing as the recording says), at the emulator's fastest
+The firmware runs EMG control, with the package `orthosis train` would make from the
+first halves of session 12345-1 (or the paper's), from the second halves replayed and
+looped for `hours` of device time (the hand opening and closing as the recording says), at the emulator's fastest
 rate, with every control step charged its cost on the ESP32-S3 (hil/cost.py). The
 device writes a HEALTH record every 10 min (heap after collection, worst step,
 overruns, lost log lines). The soak fails (exit 1) on heap growth, any fault, a lost
@@ -37,21 +38,37 @@ SLOW_SHARE_MAX = 0.001  # periods (collections aside) whose work may outlast the
 BUSY_LOAD = 1.6  # a 1-minute load average above this: other work shared the machine
 
 
-def run(hours: float, cost_factor: float, out: Path, seed: int = 0) -> RunResult:
+PACKAGES = ("shipped", "paper")
+
+
+def run(hours: float, cost_factor: float, out: Path, seed: int = 0,
+        package: str = "shipped", profile: str = "esp32s3") -> RunResult:
+    """package: "shipped" trains as `orthosis train` does (features, forest and filter
+    chosen by cross-validation: what a patient wears), "paper" the paper's envelope
+    features with a fixed forest (the HIL fixtures')."""
     out.mkdir(parents=True, exist_ok=True)
-    split = demo.split_session(demo.DATA / "12345-1")
-    model = train.train_forest(split.train, n_estimators=10, max_depth=8, seed=seed)
-    pkg = export_forest(model, out / "package", model_id="soak",
-                        extra_manifest=demo.manifest_extra()).dir
+    if package == "shipped":
+        from host import evidence
+
+        tr_s, te_s = evidence.within_split(demo.DATA / "12345-1")
+        pkg = demo.train_package([tr_s], out / "package", profile, seed=seed)
+        rec = demo.even(te_s).rec
+    elif package == "paper":
+        split = demo.split_session(demo.DATA / "12345-1")
+        model = train.train_forest(split.train, n_estimators=10, max_depth=8, seed=seed)
+        pkg = export_forest(model, out / "package", model_id="soak",
+                            extra_manifest=demo.manifest_extra()).dir
+        rec = split.test
+    else:
+        raise ValueError(f"package must be one of {PACKAGES}, got {package!r}")
     image = build_image("emu", out / "image")
     flash = install_emulated(image, out / "flash", pkg,
-                             demo.device_config(PlantParams(), stroke_mm=20.0))
+                             demo.device_config(PlantParams(), 20.0, rec.emg_mode))
     for name in ("events.log", "events.old.log", "boots"):
         (flash / name).unlink(missing_ok=True)
-    rec = split.test
     replay = Replay(rec.emg, rec.rate_hz, rec.emg_mode, loop=True)
-    rig = Rig(flash, Plant(PlantParams(), seed=seed), replay, cost_factor=cost_factor,
-              keep=False)
+    rig = Rig(flash, Plant(PlantParams(), seed=seed), replay, profile=profile,
+              cost_factor=cost_factor, keep=False)
     n = len(rec)
 
     def effort(t_us: int) -> tuple[float, float]:
@@ -153,17 +170,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cost", type=float, default=cost.FACTOR_32,
                     help=f"cost factor (default {cost.FACTOR_32}, hil/cost.py)")
     ap.add_argument("--out", type=Path, default=Path("build/soak"))
+    ap.add_argument("--package", choices=PACKAGES, default="shipped",
+                    help="shipped: trained as `orthosis train` does (default); paper: the "
+                         "paper's envelope features, 10 trees of depth 8")
     args = ap.parse_args(argv)
     t0 = time.monotonic()
     load = _LoadWatch()
     try:
-        res = run(args.hours, args.cost, args.out)
+        res = run(args.hours, args.cost, args.out, package=args.package)
     finally:
         load.stop()
     fails, fig = judge(res)
+    (args.out / "console.log").write_text("\n".join(res.console) + "\n")  # the whole log
     h = fig["health"]
     print(f"soak: {fig['device_h']} h of device time in {fig['wall_s']} s "
-          f"({fig['speed_x']}x), cost factor {args.cost}")
+          f"({fig['speed_x']}x), cost factor {args.cost}, {args.package} package")
     if h:
         print(f"live heap after collection: first {h[0]['heap_live']} B, last "
               f"{h[-1]['heap_live']} B, max {max(x['heap_live'] for x in h)} B; "

@@ -57,7 +57,43 @@ def _measure(**env: str) -> tuple[float, float]:
 def test_a_board_call_costs_the_device_estimate_not_its_emulation_times_the_factor():
     per, ref = _measure()
     # the device: a Python method (about `ref` for the call, a few bytecodes of its body)
-    # and 2 us of C: ~20 us measured. The emulation of ticks_us (the pending radio events,
-    # the clock's arithmetic) charged at 62x was 150 us a call, 2 ms of every step.
-    assert per < 50.0, (per, ref)
+    # and 2 us of C: ~20 us measured, 3 plain calls. The emulation of ticks_us (the
+    # pending radio events, the clock's arithmetic) charged at 62x was 150 us a call, 23
+    # plain calls, 2 ms of every step. Ratios: the host's load moves both alike.
+    assert per < 8 * ref, (per, ref)
     assert per > ref, (per, ref)  # and the call itself is still charged
+
+
+GUARD = """
+import emutime
+def run():
+    a = emutime.thread_cpu_us()
+    sum(range(4000000))  # one C call, no VM branch: what a host stall looks like
+    b = emutime.thread_cpu_us()
+    i = 0
+    while i < 400000:  # bytecode, branching all the time: the firmware's kind of work
+        i += 1
+    c = emutime.thread_cpu_us()
+    return b - a, c - b
+plain = run()
+emutime.guard(1000)
+guarded = run()
+print("plain=%d,%d guarded=%d,%d stalls=%d" % (plain + guarded + emutime.stalls()[:1]))
+"""
+
+
+def test_the_stall_guard_leaves_out_a_millisecond_without_a_branch_never_bytecode():
+    """The host holds the interpreter's thread for up to tens of ms while it counts as
+    running (emutime.c); the guard leaves out any stretch without a VM branch longer than
+    1 ms. Shown with a long C call standing for the stall: left out once armed, charged
+    before; a loop of bytecode as long is charged either way."""
+    proc = subprocess.run([str(MICROPYTHON), "-c", GUARD], capture_output=True, text=True,
+                          timeout=120, stdin=subprocess.DEVNULL)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    f = {k: [int(x) for x in v.split(",")] for k, v in
+         (w.split("=") for w in proc.stdout.split())}
+    (c_plain, loop_plain), (c_guard, loop_guard) = f["plain"], f["guarded"]
+    assert c_plain > 3000, f  # the C call is long enough to test with
+    assert c_guard < 1000, f  # left out (what remains is the bytecode around it)
+    assert f["stalls"][0] >= 1, f
+    assert loop_plain > 3000 and loop_guard > loop_plain / 2, f  # bytecode: charged

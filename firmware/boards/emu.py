@@ -41,6 +41,7 @@ _TX_MAX = const(2048)
 _RX_MAX = const(512)
 _PENDING_MAX = const(24)
 _PIN_DEVICE_US = const(2)  # one machine.Pin access on the ESP32-S3 (an estimate)
+_STALL_US = const(1000)  # CPU us without a VM branch: the host's, not the firmware's (emutime)
 _CALL_DEVICE_US = const(2)  # a board call's C side there: ticks, PWM, PCNT (an estimate)
 _FLASH_WRITE_US = const(1500)  # a small LittleFS append on the ESP32-S3's flash ...
 _FLASH_SECTOR = const(4096)  # ... and when it starts a new sector, its erase
@@ -112,10 +113,20 @@ class _Cpu:
             import emutime  # type: ignore[import-not-found]
 
             self._exact = emutime.thread_cpu_us
+            self._emutime = emutime
         except ImportError:
             self._exact = None
+            self._emutime = None
             self._f = open("/proc/thread-self/schedstat", "rb")
             self._buf = bytearray(64)
+
+    def guard(self):
+        """Leave the host's stalls out from now on (emutime's stall guard)."""
+        if self._emutime is not None:
+            self._emutime.guard(_STALL_US)
+
+    def stalls(self):
+        return self._emutime.stalls() if self._emutime is not None else (0, 0)
 
     def us(self):
         if self._exact is not None:
@@ -359,6 +370,8 @@ class Board:
     def wdt_start(self, timeout_ms):
         self._wdt_ms = timeout_ms
         self._fed = self._now()
+        if self._cpu is not None:  # the control loop runs: boot's long C calls are behind
+            self._cpu.guard()
 
     def wdt_feed(self):
         self.span_in()
@@ -624,4 +637,6 @@ class Board:
     def _read_into(self, buf, n):
         # a blocking readinto reads until it has n bytes, or the pipe's end
         if n and self._rx.readinto(buf, n) != n:
+            if self._cpu is not None:
+                print("EMU host stalls left out: %d, %d ms" % self._cpu.stalls())
             raise SystemExit(0)  # the emulator powered the board off
