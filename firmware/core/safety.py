@@ -24,7 +24,8 @@ release the tendon so the hand can close, confirm it is slack, motor off (core.r
   a source too fast or too slow; not a lossy link); clears after a window back in range,
   or once EMG no longer drives the tendon;
 - ENCODER also when the encoder says home and the tendon is taut (above `slack_n`) for
-  `release_confirm_ms` with nothing retracting: the tendon is not where the count says;
+  `release_confirm_ms` with nothing retracting: the tendon is not where the count says
+  (a wait over which the force fell by `RELAX_N` or more starts another: still letting go);
 - BUTTON_STUCK: a press held longer than `button_max`;
 - EXCEPTION: the control step raised.
 
@@ -46,6 +47,7 @@ from micropython import const
 from core import faults
 from core.clock import AGE_MAX, age
 
+RELAX_N = 1.0  # N a tendon still letting go sheds per release_confirm wait (ENCODER at home)
 RANGE_LIMIT = const(0x7FFFF0)  # HX711 saturates at 0x7FFFFF / -0x800000
 _RATE_WINDOW_US = const(1000000)
 _COAST_US = const(300000)  # a motor cut at full speed has stopped by then
@@ -68,6 +70,7 @@ class Safety:
         self.home = 0.5 * counts_per_mm  # counts: at home, for the follow check
         self.slack = cfg["slack_n"] * cpn  # load-cell counts: below, the tendon is slack
         self.taut_us = cfg["release_confirm_ms"] * 1000
+        self.relax = RELAX_N * cpn  # counts a still-releasing tendon sheds per wait
         self.emg_timeout = cfg["emg_timeout_ms"] * 1000
         self.emg_settle = cfg["emg_settle_ms"] * 1000
         self.stall_us = cfg["stall_ms"] * 1000
@@ -92,6 +95,7 @@ class Safety:
         self._idle = 0  # us without a retracting command ...
         self._idle_dx = 0  # ... and the retraction counted meanwhile, once it coasted out
         self._taut = 0  # us the tendon has been taut at "home" with nothing retracting
+        self._taut_f = 0  # the force when that wait began
         self._follow_f = None  # force at the start of a retraction from home
         self._emg_flow = 0  # us frames have been flowing
         self._pressed = 0  # us the button has been held
@@ -218,11 +222,19 @@ class Safety:
                 self._idle_dx += dx
                 if self._idle_dx > self.wrong:
                     self._raise(faults.ENCODER)
-        # home by the count, nothing retracting, and yet the tendon pulls: the count lies
+        # home by the count, nothing retracting, and yet the tendon pulls: the count lies.
+        # Unless it is still letting go: a release's last millimetre, slowed by late
+        # periods, can hold it above slack past the wait, the force falling all along
+        # (the soak's false ENCODER); each wait that sheds `relax` starts another
         if x <= self.home and duty <= 0 and self.force_trusted() and self.force > self.slack:
+            if self._taut == 0:
+                self._taut_f = self.force
             self._taut = age(self._taut, dt)
             if self._taut >= self.taut_us:
-                self._raise(faults.ENCODER)
+                if self._taut_f - self.force >= self.relax:
+                    self._taut = 0
+                else:
+                    self._raise(faults.ENCODER)
         else:
             self._taut = 0
         # speed |dx| / dt in counts per second, whole counts

@@ -274,6 +274,34 @@ def test_a_taut_tendon_at_home_after_exactly_release_confirm_ms():
     assert _on(s, faults.ENCODER)
 
 
+def test_a_tendon_still_letting_go_at_home_is_not_an_encoder_fault():
+    """The soak's false ENCODER: late periods slow the release's last millimetre, and the
+    tendon is above slack at the home count past release_confirm_ms while its force falls
+    (measured: 7.7 N to 3.7 N in 370 ms, duty -164 to -41). A wait that shed RELAX_N (1 N,
+    1000 counts) starts another; one that shed a count less is the count lying."""
+    s, c = _safety(), _Cell()
+    f = 8000
+    for _ in range(4):  # 60 counts less a period: 1.14 N by each verdict, another wait
+        for _ in range(20):
+            _chk(s, c, f, x=0, duty=-50)
+            f -= 60
+        assert not s.active, f
+    for drop, fault in ((1000, False), (999, True)):
+        s, c = _safety(), _Cell()
+        _chk(s, c, 8000, x=0)  # the wait begins at 8 N
+        for _ in range(18):
+            _chk(s, c, 8000, x=0)
+        _chk(s, c, 8000 - drop, x=0)  # 200 ms: the verdict
+        assert _on(s, faults.ENCODER) == fault, drop
+    # and when it stops falling above slack, the next wait ends in the fault
+    s, c = _safety(), _Cell()
+    for k in range(39):
+        _chk(s, c, 9000 - 60 * min(k, 19), x=0)  # 1.14 N in the first wait, then steady
+    assert not s.active
+    _chk(s, c, 9000 - 60 * 19, x=0)
+    assert _on(s, faults.ENCODER)
+
+
 def test_taut_means_above_slack_at_or_below_the_home_count():
     for f, x in ((3000, 0),  # exactly slack: slack
                  (2000, 0),  # 2 N: slack
