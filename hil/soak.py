@@ -4,8 +4,9 @@
 
 The firmware runs EMG control, with the package `orthosis train` would make from the
 first halves of session 12345-1 (or the paper's), from the second halves replayed and
-looped for `hours` of device time (the hand opening and closing as the recording says), at the emulator's fastest
-rate, with every control step charged its cost on the ESP32-S3 (hil/cost.py). The
+looped for `hours` of device time (the hand opening and closing as the recording says),
+at the emulator's fastest rate, with every control step charged its cost on the ESP32-S3
+(hil/cost.py). The
 device writes a HEALTH record every 10 min (heap after collection, worst step,
 overruns, lost log lines). The soak fails (exit 1) on heap growth, any fault, a lost
 log record or a log whose flash copy differs from what was logged, more than 0.1 % of
