@@ -36,6 +36,11 @@ from host.flash import build_image, install_emulated
 HEAP_GROWTH_MAX = 1024  # bytes of live heap the last HEALTH may hold over the first
 GC_PERIODS_MAX = 3  # a collection may delay the next step by this many control periods
 SLOW_SHARE_MAX = 0.001  # periods (collections aside) whose work may outlast the period
+BOOT_FAULTS = ("LOADCELL_SILENT", "EMG_TIMEOUT")  # until tared and streaming
+WARNINGS_FAIL = ("MODEL", "PACKAGE", "MYO", "BLE", "RING_OVERFLOW", "CONFIG")
+FRAME_HZ = 50
+FRAMES_MIN_SHARE = 0.99  # of the 50 Hz frames from the first stream on
+STALL_EVERY_S = 10.0  # stall-guard gaps allowed: one per this many s of device time
 BUSY_LOAD = 1.6  # a 1-minute load average above this: other work shared the machine
 
 
@@ -82,14 +87,30 @@ def run(hours: float, cost_factor: float, out: Path, seed: int = 0,
     return rig.run(hours * 3600.0)
 
 
-def judge(res: RunResult) -> tuple[list[str], dict]:
+def judge(res: RunResult, hours: float | None = None) -> tuple[list[str], dict]:
     lines = res.console
     records = eventlog.records(lines)
     health = [_fields(r.text) | {"t_s": r.t_ms / 1000} for r in records if r.code == "HEALTH"]
     stop = [_fields(r.text) for r in records if r.code == "STOP"]
+    # at boot the load cell is silent until tared and EMG absent until the Myo streams:
+    # those two, raised before both, are expected; any other error or fault is not
+    ready = [r.t_ms for r in records if r.code == "TARE" or r.code == "MYO"
+             and "streaming" in r.text]
+    up_ms = max(ready) if len(ready) >= 2 else float("inf")
     faults = [f"{r.t_ms / 1000:.0f} s {r.word}" for r in records if r.code == "FAULT"
-              and r.t_ms > 1000]  # boot-time faults (silent until tared) are expected
+              and not (r.word in BOOT_FAULTS and r.t_ms < up_ms)]
+    errors = [f"{r.t_ms / 1000:.0f} s {r.level} {r.code}" for r in records
+              if (r.level == "E" and r.code != "FAULT")
+              or (r.level == "W" and r.code in WARNINGS_FAIL)]
     fails = []
+    if up_ms == float("inf"):
+        fails.append("the load cell was never tared or the Myo never streamed")
+    if errors:
+        fails.append("errors: " + ", ".join(errors[:5]))
+    boots = [r for r in records if r.code == "BOOT"]
+    if not boots or any(_fields(r.text).get("mode", -1) != 0 for r in boots) \
+            or any(r.code == "MODE" for r in records):
+        fails.append("not in EMG mode throughout")
     if len(health) < 2:
         fails.append(f"only {len(health)} HEALTH records")
     else:
@@ -116,13 +137,38 @@ def judge(res: RunResult) -> tuple[list[str], dict]:
                      "by their work")
     if res.resets:
         fails.append(f"{len(res.resets)} watchdog resets")
+    if hours is not None and res.sim_s < hours * 3600.0 - 1.0:
+        fails.append(f"ran {res.sim_s:.0f} s of device time, not {hours * 3600:.0f}")
+    if res.returncode not in (0, None):
+        fails.append(f"the firmware exited {res.returncode}")
+    # EMG frames at 50 Hz from the first stream to the end (a stalled armband, a mode that
+    # is not EMG, a model dropped: control stops, the frames with it)
+    want = FRAME_HZ * (res.sim_s - (up_ms / 1000 if up_ms != float("inf") else 0.0))
+    if final.get("frames", 0) < FRAMES_MIN_SHARE * want:
+        fails.append(f"{final.get('frames', 0)} EMG frames, {want:.0f} expected")
+    stalls = _stalls(lines)
+    if stalls[0] > res.sim_s / STALL_EVERY_S:
+        fails.append(f"{stalls[0]} host stalls left out of the clock ({stalls[1]} ms): more "
+                     f"than one per {STALL_EVERY_S:.0f} s, a firmware path, not the host")
     figures = {
         "device_h": round(res.sim_s / 3600, 2), "wall_s": round(res.wall_s, 1),
         "speed_x": round(res.speed, 1), "health": health, "stop": final,
         "rig_worst_step_us": res.worst_step_us, "returncode": res.returncode,
         "work_ms": {q: res.work_percentile(q) for q in (50, 90, 99, 99.9)},
+        "stalls": stalls,
     }
     return fails, figures
+
+
+def _stalls(lines: list[str]) -> tuple[int, int]:
+    """(gaps, ms) the emulator's stall guard left out, summed over the boots."""
+    n = ms = 0
+    for ln in lines:
+        m = re.match(r"EMU host stalls left out: (\d+), (\d+) ms", ln)
+        if m:
+            n += int(m.group(1))
+            ms += int(m.group(2))
+    return n, ms
 
 
 class _LoadWatch:
@@ -181,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
         res = run(args.hours, args.cost, args.out, package=args.package)
     finally:
         load.stop()
-    fails, fig = judge(res)
+    fails, fig = judge(res, args.hours)
     (args.out / "console.log").write_text("\n".join(res.console) + "\n")  # the whole log
     h = fig["health"]
     print(f"soak: {fig['device_h']} h of device time in {fig['wall_s']} s "
@@ -198,6 +244,8 @@ def main(argv: list[str] | None = None) -> int:
     pct = ", ".join(f"p{q} {v}" for q, v in fig["work_ms"].items())
     print(f"work per period (ms, on the ESP32-S3 by the cost model): {pct}, "
           f"max {fig['rig_worst_step_us'] / 1000:.1f}")
+    print(f"host stalls the cost model left out (emutime's guard): {fig['stalls'][0]}, "
+          f"{fig['stalls'][1]} ms of host CPU beyond 1 ms each")
     for x in h:
         print(f"  {x['t_s'] / 3600:5.2f} h  heap_live {x['heap_live']:6d} B  worst "
               f"{x['worst_us']:6d} us  gc {x['worst_gc_us']:6d} us  slow {x['slow']}  "

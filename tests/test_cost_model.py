@@ -84,9 +84,9 @@ print("plain=%d,%d guarded=%d,%d stalls=%d" % (plain + guarded + emutime.stalls(
 
 def test_the_stall_guard_leaves_out_a_millisecond_without_a_branch_never_bytecode():
     """The host holds the interpreter's thread for up to tens of ms while it counts as
-    running (emutime.c); the guard leaves out any stretch without a VM branch longer than
-    1 ms. Shown with a long C call standing for the stall: left out once armed, charged
-    before; a loop of bytecode as long is charged either way."""
+    running (emutime.c); the guard leaves out what exceeds 1 ms of any stretch without a
+    VM branch. Shown with a long C call standing for the stall: charged 1 ms once armed,
+    all of it before; a loop of bytecode as long is charged either way."""
     proc = subprocess.run([str(MICROPYTHON), "-c", GUARD], capture_output=True, text=True,
                           timeout=120, stdin=subprocess.DEVNULL)
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -94,6 +94,78 @@ def test_the_stall_guard_leaves_out_a_millisecond_without_a_branch_never_bytecod
          (w.split("=") for w in proc.stdout.split())}
     (c_plain, loop_plain), (c_guard, loop_guard) = f["plain"], f["guarded"]
     assert c_plain > 3000, f  # the C call is long enough to test with
-    assert c_guard < 1000, f  # left out (what remains is the bytecode around it)
+    assert 1000 <= c_guard < 2000, f  # left out beyond the threshold, which stays charged
     assert f["stalls"][0] >= 1, f
     assert loop_plain > 3000 and loop_guard > loop_plain / 2, f  # bytecode: charged
+
+
+LEAK = """
+import emutime
+from boards import emu
+b = emu.Board()
+b.wdt_start(1000)
+def boom():
+    raise MemoryError("in the handler")
+orig = b._poll_pending
+b._poll_pending = boom
+try:
+    b.ticks_us()
+except MemoryError:
+    pass
+b._poll_pending = orig
+t0 = b.ticks_us()
+c0 = emutime.thread_cpu_us()
+i = 0
+while i < 200000:
+    i += 1
+host = emutime.thread_cpu_us() - c0
+d = b._suspend()
+b._resume(d)
+print("depth=%d host_us=%d emulated_us=%d" % (b._depth, host, b.ticks_us() - t0))
+"""
+
+
+def _board_script(code: str) -> dict[str, str]:
+    env = dict(os.environ, MICROPYPATH=str(ROOT / "firmware"), ORTHO_EMU_RX="0",
+               ORTHO_EMU_TX="1", ORTHO_COST_FACTOR=repr(FACTOR))
+    proc = subprocess.run([str(MICROPYTHON), "-c", code], env=env, capture_output=True,
+                          text=True, timeout=120, stdin=subprocess.DEVNULL)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return dict(w.split("=") for w in proc.stdout.split())
+
+
+def test_a_span_an_exception_left_does_not_hide_the_steps_work():
+    """REVIEW s17 F2b: an exception inside a board call (an IRQ handler's, delivered there)
+    left the span open, and the next event's suspend took the firmware's bytecode in
+    between off the clock (11 ms here, ~700 ms on the device, charged 0)."""
+    f = _board_script(LEAK)
+    assert f["depth"] == "0", f
+    assert int(f["emulated_us"]) >= 0.5 * FACTOR * int(f["host_us"]), f
+
+
+LONG = """
+import micropython
+from boards import emu
+b = emu.Board()
+b.wdt_start(1000)
+@micropython.viper
+def walk(n: int) -> int:
+    s = 0
+    i = 0
+    while i < n:
+        s += i ^ (s >> 3)
+        i += 1
+    return s
+t0 = b.ticks_us()
+walk(3000000)
+print("emulated_us=%d stalls=%d" % (b.ticks_us() - t0, b._cpu.stalls()[0]))
+"""
+
+
+def test_a_long_native_call_is_charged_the_threshold_and_counted():
+    """REVIEW s17 F2a: the guard took a native routine longer than 1 ms (no VM branch)
+    off the clock entirely. It is charged the threshold, 62 ms on the device (a late
+    period, never free), and counted: the soak fails when such gaps recur."""
+    f = _board_script(LONG)
+    assert int(f["emulated_us"]) >= 0.9 * FACTOR * 1000, f
+    assert int(f["stalls"]) >= 1, f

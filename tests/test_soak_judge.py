@@ -44,3 +44,60 @@ def test_a_missing_or_changed_record_fails(tmp_path: Path) -> None:
     changed = logged[4:-1] + [logged[-1].replace("STOP", "STOQ")]
     assert _verdict(tmp_path, logged[2:4], changed, logged)
     assert _verdict(tmp_path, [], [], logged)  # nothing on flash at all
+
+
+# the verdict on what the device did (REVIEW s17 F3: each of these passed before) ---------
+
+_H = "heap_live=40512 worst_us=900 worst_gc_us=900 slow=0 overruns=0 steps=%d frames=%d"
+_BOOT = ["1:200.000 I BOOT mode=0 emg_mode=3 stroke=20.0",
+         "1:300.000 E FAULT LOADCELL_SILENT", "1:300.000 E FAULT EMG_TIMEOUT",
+         "1:500.000 I TARE offset=160916", "1:800.000 I MYO streaming EMG mode 3, battery 85%"]
+
+
+def _soak_log(head: list[str], frames_per_step: float = 0.5, n: int = 24) -> list[str]:
+    """4 h of HEALTH records every 10 min and a clean STOP after `head`."""
+    lines = list(head)
+    for k in range(1, n + 1):
+        steps = 60000 * k
+        lines.append(f"1:{600000.0 * k:.3f} I HEALTH " + _H % (steps, steps * frames_per_step))
+    steps = 60000 * n
+    lines.append(f"1:{600000.0 * n + 1:.3f} I STOP steps={steps} "
+                 f"frames={int(steps * frames_per_step)} heap_peak=50000 heap_hw=60000 "
+                 "bad=0 overruns=0 slow=0 worst_us=900 worst_gc_us=900 log_lost=0")
+    return lines
+
+
+def _judge(tmp: Path, logged: list[str], extra: tuple[str, ...] = (),
+           sim_s: float = 4 * 3600.0) -> list[str]:
+    (tmp / "events.log").write_text("".join(ln + "\n" for ln in logged))
+    empty = np.zeros(0)
+    res = RunResult(console=logged + list(extra), telemetry=empty, trace=empty,
+                    conversions=empty, sim_s=sim_s, wall_s=1.0, returncode=0, flash=tmp)
+    return soak.judge(res, hours=4.0)[0]
+
+
+def test_a_clean_soak_passes_its_boot_faults_included(tmp_path: Path) -> None:
+    assert _judge(tmp_path, _soak_log(_BOOT), ("EMU host stalls left out: 130, 350 ms",)) == []
+
+
+def test_a_latched_fault_at_boot_fails(tmp_path: Path) -> None:
+    head = _BOOT[:1] + ["1:12.500 E FAULT CONFIG"] + _BOOT[1:]
+    assert any("faults" in f for f in _judge(tmp_path, _soak_log(head)))
+
+
+def test_a_model_dropped_or_a_mode_change_fails(tmp_path: Path) -> None:
+    head = _BOOT + ["1:60000.000 W PACKAGE model failed at run time: IndexError(); button only"]
+    assert any("errors" in f for f in _judge(tmp_path, _soak_log(head)))
+    head = [_BOOT[0].replace("mode=0", "mode=1")] + _BOOT[1:]
+    assert any("EMG mode" in f for f in _judge(tmp_path, _soak_log(head)))
+
+
+def test_no_emg_frames_or_a_short_run_fails(tmp_path: Path) -> None:
+    assert any("frames" in f for f in _judge(tmp_path, _soak_log(_BOOT, 0.0)))
+    assert any("device time" in f for f in _judge(tmp_path, _soak_log(_BOOT), sim_s=3600.0))
+    assert any("tared" in f for f in _judge(tmp_path, _soak_log(_BOOT[:1])))
+
+
+def test_stalls_left_out_beyond_one_per_10_s_fail(tmp_path: Path) -> None:
+    fails = _judge(tmp_path, _soak_log(_BOOT), ("EMU host stalls left out: 90000, 2400000 ms",))
+    assert any("stalls" in f for f in fails)

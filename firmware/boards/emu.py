@@ -144,6 +144,19 @@ class _Cpu:
         return v
 
 
+def _irq(bluetooth, event, data):
+    """One event to the firmware's handler. An exception there is the device's
+    modbluetooth's to handle: printed, and the handler disabled (invoke_irq_handler)."""
+    try:
+        bluetooth._dispatch(event, data, len(data))
+    except Exception as e:
+        print("Unhandled exception in IRQ callback handler")
+        import sys
+
+        sys.print_exception(e)
+        bluetooth._disable()
+
+
 def device_id():
     """The emulated chip's id (the rig's ORTHO_DEVICE_ID): INFO's, what a package names."""
     return bytes.fromhex(os.getenv("ORTHO_DEVICE_ID") or "e0e0e0e0e0e00001")
@@ -297,10 +310,11 @@ class Board:
         if self._dispatching:
             return self._irq_t
         self.span_in()
-        self._poll_pending()
-        t = self._now()
-        self.span_out(_CALL_DEVICE_US)
-        return t
+        try:
+            self._poll_pending()
+            return self._now()
+        finally:
+            self.span_out(_CALL_DEVICE_US)
 
     def sleep_until(self, t):
         now = self._now()
@@ -314,17 +328,21 @@ class Board:
     def motor(self, duty):
         if duty != self._duty:
             self.span_in()
-            self._duty = duty
-            self._act()
-            self.span_out(_CALL_DEVICE_US)
+            try:
+                self._duty = duty
+                self._act()
+            finally:
+                self.span_out(_CALL_DEVICE_US)
 
     def clutch(self, engaged):
         c = 1 if engaged else 0
         if c != self._clutch:
             self.span_in()
-            self._clutch = c
-            self._act()
-            self.span_out(_CALL_DEVICE_US)
+            try:
+                self._clutch = c
+                self._act()
+            finally:
+                self.span_out(_CALL_DEVICE_US)
 
     def _act(self):
         """Record when an actuator changed, so the plant applies it at that instant."""
@@ -341,21 +359,15 @@ class Board:
     def encoder(self):
         if self._faults & _F_ENCODER_IO:
             raise OSError(5)
-        self.span_in()
-        self._poll_pending()
-        self.span_out(_CALL_DEVICE_US)
+        self._call()
         return self._enc
 
     def button(self):
-        self.span_in()
-        self._poll_pending()
-        self.span_out(_CALL_DEVICE_US)
+        self._call()
         return bool(self._button)
 
     def led(self, state):
-        self.span_in()
-        self._poll_pending()
-        self.span_out(_CALL_DEVICE_US)
+        self._call()
         self._led = state
 
     def repl(self):
@@ -375,10 +387,12 @@ class Board:
 
     def wdt_feed(self):
         self.span_in()
-        now = self._now()
-        if self._feed_stops < 0 or ticks.diff(now, self._feed_stops) < 0:
-            self._fed = now
-        self.span_out(_CALL_DEVICE_US)
+        try:
+            now = self._now()
+            if self._feed_stops < 0 or ticks.diff(now, self._feed_stops) < 0:
+                self._fed = now
+        finally:
+            self.span_out(_CALL_DEVICE_US)
 
     def reset_cause(self):
         return self._reset_cause
@@ -402,15 +416,11 @@ class Board:
     def serial_write(self, data):
         """Never blocks (drivers.usbtx): the sync drains what the host's FIFO takes. The
         ring's put is the device's own code (boards/esp32s3.py), charged as it runs."""
-        self.span_in()
-        self._poll_pending()
-        self.span_out(0)
+        self._call(0)
         return self.tx.put(data)
 
     def serial_read(self, buf):
-        self.span_in()
-        self._poll_pending()
-        self.span_out(_CALL_DEVICE_US)
+        self._call()
         n = self._in_len - self._in_pos
         if n <= 0:
             return 0
@@ -439,6 +449,14 @@ class Board:
             cost += self._erase_us
         self._host_io(c0, cost)
         return size
+
+    def _call(self, device_us=_CALL_DEVICE_US):
+        """A board call's emulation: the radio events due, charged as the device's C."""
+        self.span_in()
+        try:
+            self._poll_pending()
+        finally:
+            self.span_out(device_us)
 
     def span_in(self):
         """Entering code that stands for the device's C: not charged at the bytecode
@@ -501,7 +519,7 @@ class Board:
                 self._irq_t = t_ev if ticks.diff(t_ev, now) > 0 else now
                 depth = self._suspend()
                 try:
-                    bluetooth._dispatch(ev[0], ev[1], len(ev[1]))  # type: ignore[attr-defined]
+                    _irq(bluetooth, ev[0], ev[1])
                 finally:
                     self._resume(depth)
         finally:
@@ -622,7 +640,7 @@ class Board:
             try:
                 for t_ev, event, data in now_events:
                     self._irq_t = t_ev  # the IRQ fires at the event's own time, in the sleep
-                    bluetooth._dispatch(event, data, len(data))  # type: ignore[attr-defined]
+                    _irq(bluetooth, event, data)
             finally:
                 self._dispatching = False
         self._base = self._mono = t_now

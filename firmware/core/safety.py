@@ -25,7 +25,7 @@ release the tendon so the hand can close, confirm it is slack, motor off (core.r
   or once EMG no longer drives the tendon;
 - ENCODER also when the encoder says home and the tendon is taut (above `slack_n`) for
   `release_confirm_ms` with nothing retracting: the tendon is not where the count says
-  (a wait over which the force fell by `RELAX_N` or more starts another: still letting go);
+  (another wait while the force keeps falling `RELAX_N` a wait: still letting go);
 - BUTTON_STUCK: a press held longer than `button_max`;
 - EXCEPTION: the control step raised.
 
@@ -95,7 +95,8 @@ class Safety:
         self._idle = 0  # us without a retracting command ...
         self._idle_dx = 0  # ... and the retraction counted meanwhile, once it coasted out
         self._taut = 0  # us the tendon has been taut at "home" with nothing retracting
-        self._taut_f = 0  # the force when that wait began
+        self._taut_f = 0  # the force when the first of those waits began
+        self._waits = 0  # waits that ended with the force still falling, in a row
         self._follow_f = None  # force at the start of a retraction from home
         self._emg_flow = 0  # us frames have been flowing
         self._pressed = 0  # us the button has been held
@@ -225,18 +226,22 @@ class Safety:
         # home by the count, nothing retracting, and yet the tendon pulls: the count lies.
         # Unless it is still letting go: a release's last millimetre, slowed by late
         # periods, can hold it above slack past the wait, the force falling all along
-        # (the soak's false ENCODER); each wait that sheds `relax` starts another
+        # (the soak's false ENCODER). Another wait only while the force keeps pace, `relax`
+        # below the first wait's force per wait: at most (first - slack) / relax waits,
+        # and a force that swings (clonus) or holds gets no more than its fall allows
         if x <= self.home and duty <= 0 and self.force_trusted() and self.force > self.slack:
-            if self._taut == 0:
+            if self._taut == 0 and self._waits == 0:
                 self._taut_f = self.force
             self._taut = age(self._taut, dt)
             if self._taut >= self.taut_us:
-                if self._taut_f - self.force >= self.relax:
+                self._waits += 1
+                if self._taut_f - self.force >= self.relax * self._waits:
                     self._taut = 0
                 else:
                     self._raise(faults.ENCODER)
         else:
             self._taut = 0
+            self._waits = 0
         # speed |dx| / dt in counts per second, whole counts
         still = dt > 0 and abs(dx) * 1000000 // dt < self.stall_speed
         if driven and still and abs(error) > self.stall_error:

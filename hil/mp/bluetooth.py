@@ -82,6 +82,12 @@ def _no_span(*_):
     pass
 
 
+def _disable():
+    """The handler raised: the port prints it and sets the handler to None."""
+    if _ble is not None:
+        _ble._handler = None
+
+
 _span_in = _span_out = _no_span
 _REQ_DEVICE_US = const(30)  # a GATT request's C on the ESP32-S3: NimBLE's mbufs, L2CAP, HCI
 _IRQ_DEVICE_US = const(10)  # an event's way from NimBLE's task to the Python handler

@@ -302,6 +302,34 @@ def test_a_tendon_still_letting_go_at_home_is_not_an_encoder_fault():
     assert _on(s, faults.ENCODER)
 
 
+def _first_encoder(force, n):
+    """The period at which ENCODER comes, one conversion a period at the home count."""
+    s, c = _safety(), _Cell()
+    for i in range(n):
+        _chk(s, c, int(force(i)), x=0)
+        if s.active & faults.ENCODER:
+            return i
+    return None
+
+
+def test_a_swinging_force_at_home_cannot_defer_encoder():
+    """REVIEW s17 F1: with each wait judged against its own start, a 5 Hz clonus (5 N about
+    20 N) or a force that climbs back between waits deferred ENCODER for ever. Against the
+    first wait's force, 1 N down per wait: a force that does not fall on average gets a
+    few waits at most (20 periods each), a monotone fall from 20 N 17 at most."""
+    import math
+
+    for period, amp in ((20, 5000), (10, 4000)):  # clonus 5 Hz, tremor 10 Hz
+        for phase in range(0, 2 * period, 3):
+            got = _first_encoder(lambda i, a=amp, ph=phase, n=period: 20000 + a * math.sin(
+                2 * math.pi * (i + ph / 2) / n), 3000)
+            assert got is not None and got <= 8 * 20, (period, phase, got)
+    got = _first_encoder(lambda i: 20000 - 55 * (i % 20), 3000)  # teeth: no trend
+    assert got is not None and got <= 3 * 20, got
+    got = _first_encoder(lambda i: max(20000 - 60 * i, 3500), 6000)  # falls, then holds
+    assert got is not None and got <= 18 * 20 + 20, got
+
+
 def test_taut_means_above_slack_at_or_below_the_home_count():
     for f, x in ((3000, 0),  # exactly slack: slack
                  (2000, 0),  # 2 N: slack

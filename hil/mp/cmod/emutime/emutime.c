@@ -13,9 +13,12 @@
 // in `make soak`. The firmware itself never goes that long without a branch of the VM:
 // the VM calls emutime_hook every EMUTIME_EVERY branches (a few microseconds of
 // bytecode), so a gap longer than the guard's threshold between two looks at the clock is
-// the host's, and thread_cpu_us leaves it out. A single C call that long (gc.collect of
-// the 192 KiB heap takes at most ~0.3 ms here) would be left out too: the guard is only
-// armed once the control loop runs, and stalls() counts what it left out.
+// the host's, and thread_cpu_us leaves out what exceeds the threshold: a gap is charged
+// the threshold (62 ms on the device at the factor), never nothing. A single C call or
+// native routine of the firmware's that long would be charged only that much: kinder than
+// the board, so the guard is armed only once the control loop runs (gc.collect of the
+// 192 KiB heap takes ~0.1 ms here, the forest's viper walk ~1 us) and stalls() counts
+// every gap, which the soak reports and limits (a firmware path would recur every step).
 #include <time.h>
 
 #include "py/runtime.h"
@@ -36,7 +39,7 @@ static uint64_t cpu_ns(void) {
 static uint64_t look(void) {
     uint64_t t = cpu_ns();
     if (guard_ns && t - last_ns > guard_ns) {
-        stalled_ns += t - last_ns;
+        stalled_ns += t - last_ns - guard_ns;  // the threshold itself stays charged
         stalls++;
     }
     last_ns = t;
@@ -65,7 +68,7 @@ static mp_obj_t emutime_guard(mp_obj_t threshold_us) {
 }
 static MP_DEFINE_CONST_FUN_OBJ_1(emutime_guard_obj, emutime_guard);
 
-// stalls(): (how many, ms in all) the guard left out
+// stalls(): (how many gaps, ms left out in all)
 static mp_obj_t emutime_stalls(void) {
     mp_obj_t items[2] = {
         MP_OBJ_NEW_SMALL_INT((mp_int_t)stalls),
