@@ -13,6 +13,7 @@ MODULES = [
     "safety_cases", "review9_cases", "control_law_cases", "link_cases", "package_cases",
     "app_fault_cases", "service_cases", "safety_bounds_cases", "release_homing_cases",
     "schema_cases", "protocol_cases", "package_bounds_cases", "telemetry_cases",
+    "features_viper_cases",
 ]
 PAIRS = [(m, n) for m in MODULES for n in cases(m)]
 
@@ -34,7 +35,8 @@ def test_micropython(module: str, tmp_path) -> None:
 
 
 # the cases that swap a viper helper for its bytecode twin, and the heap-locked frame path
-BYTECODE_MODULES = ["frames_cases", "link_cases", "telemetry_cases", "alloc_cases"]
+BYTECODE_MODULES = ["frames_cases", "link_cases", "telemetry_cases", "alloc_cases",
+                    "features_viper_cases"]
 
 
 @pytest.mark.parametrize("module", BYTECODE_MODULES)

@@ -31,6 +31,7 @@ Every extractor keeps running sums over preallocated rings: `push` is O(channels
 allocates nothing (heap-locked in tests/mp/alloc_cases.py). `push(sample)` returns True
 when `frame` holds a new 50 Hz vector; `frame` is reused.
 """
+import sys
 from array import array
 
 from micropython import const
@@ -46,6 +47,20 @@ FEATURE_MAX = const(65535)  # core.forest.FEATURE_MAX
 MAX_DEADBAND = const(64)
 MAX_STEP = const(64)
 
+
+def _fast():
+    """(core.features_viper.td, .frame) on MicroPython where the image has them, else
+    Nones."""
+    if sys.implementation.name != "micropython":
+        return None, None
+    try:
+        from core.features_viper import frame, td
+    except Exception:  # not in this image, or native code for another architecture
+        return None, None
+    return td, frame
+
+
+_td_fast, _frame_fast = _fast()
 
 
 class RawEnvelope:
@@ -121,9 +136,10 @@ class RawTD:
         self._abs = array("H", [0] * n)  # |x| and |dx| of a calibrated sample fit 16 bits
         self._dif = array("H", [0] * n)
         self._flags = bytearray(n)  # bit 0 zero crossing, bit 1 slope-sign change
-        self._prev = array("l", [0] * CHANNELS)
-        self._prev2 = array("l", [0] * CHANNELS)
-        self._sums = array("l", [0] * (4 * CHANNELS))
+        # "i": 4 bytes on every build (core.features_viper reads them as 32-bit words)
+        self._prev = array("i", [0] * CHANNELS)
+        self._prev2 = array("i", [0] * CHANNELS)
+        self._sums = array("i", [0] * (4 * CHANNELS))
         self.frame = array("l", [0] * (4 * CHANNELS))
         self.reset()
 
@@ -141,9 +157,39 @@ class RawTD:
         self._pos = 0
         self._seen = 0
 
+    # heap-locked in tests/mp/alloc_cases.py and tests/mp/features_viper_cases.py
     def push(self, sample):
-        """Add one raw sample; True when self.frame holds a new 50 Hz feature vector."""
+        """Add one raw sample; True when self.frame holds a new 50 Hz feature vector.
+
+        An array (core.myo's and core.donning's array("l")) goes through
+        core.features_viper where the image has it; anything else, and CPython, through
+        the bytecode loop. Same sums either way."""
         base = self._pos * CHANNELS
+        if _td_fast is not None and type(sample) is array:
+            _td_fast(sample, base, self.deadband, self._prev, self._prev2, self._sums,
+                     self._abs, self._dif, self._flags)
+        else:
+            self._add(sample, base)
+        self._pos += 1
+        if self._pos == self.window:
+            self._pos = 0
+        self._seen += 1
+        seen = self._seen
+        if seen < self.window or seen % DECIMATION:
+            return False
+        if seen % self.step == 0 or seen - self.window < DECIMATION:
+            if _frame_fast is not None:
+                _frame_fast(self._sums, self.frame)
+            else:
+                sums = self._sums
+                frame = self.frame
+                for k in range(4 * CHANNELS):
+                    v = sums[k]
+                    frame[k] = v if v < FEATURE_MAX else FEATURE_MAX
+        return True
+
+    def _add(self, sample, base):
+        """The bytecode channel loop of push (core.features_viper.td in native code)."""
         sums = self._sums
         ab = self._abs
         df = self._dif
@@ -179,19 +225,6 @@ class RawTD:
             fl[i] = f
             prev2[c] = p1
             prev[c] = x
-        self._pos += 1
-        if self._pos == self.window:
-            self._pos = 0
-        self._seen += 1
-        seen = self._seen
-        if seen < self.window or seen % DECIMATION:
-            return False
-        if seen % self.step == 0 or seen - self.window < DECIMATION:
-            frame = self.frame
-            for k in range(4 * CHANNELS):
-                v = sums[k]
-                frame[k] = v if v < FEATURE_MAX else FEATURE_MAX
-        return True
 
 
 class FrameValues:
