@@ -41,7 +41,10 @@ PERIOD_US = 1_000_000 // config.DEFAULTS["control_hz"]
 SLACK_N = config.DEFAULTS["slack_n"]
 HARD_N = config.DEFAULTS["force_hard_n"]
 STROKE = 20.0
-HOLD_S = 2.5  # the hand is held open from 1.0 s (button) or by EMG when the fault strikes
+PRESS_S = 1.5  # the user presses once the device is ready: with the cost model on it is
+# armed ~1.1 s after power-on (tared at 0.55 s, LOADCELL_SILENT cleared 0.5 s later), and a
+# press held from before that must be let go first (core.app)
+HOLD_S = 3.0  # the hand is held open from PRESS_S (button) or by EMG when the fault strikes
 
 
 @dataclass
@@ -301,7 +304,7 @@ def run_one(bench: Bench, f: Fault, k: int) -> Row:
     if f.mode == "emg":
         at = at_open(bench)
     elif f.mode == "button" and f.hold:
-        rig.at(1.0, _press)
+        rig.at(PRESS_S, _press)
         rig.at(f.release_s if f.release_s is not None else f.run_s - 2.5, _release)
     if f.boot:
         f.inject(rig) if at == 0.0 else rig.at(at, f.inject)

@@ -20,7 +20,7 @@ def _run(bench, f, k, setup=None):
         setup(rig)
     at = matrix.at_open(bench) if f.mode == "emg" else f.at_s
     if f.mode == "button" and f.hold:
-        rig.at(1.0, matrix._press)
+        rig.at(matrix.PRESS_S, matrix._press)
         rig.at(f.release_s if f.release_s is not None else f.run_s - 2.5, matrix._release)
     if f.boot and at == 0.0:
         f.inject(rig)

@@ -327,25 +327,24 @@ class Board:
 
     def motor(self, duty):
         if duty != self._duty:
-            self.span_in()
-            try:
-                self._duty = duty
-                self._act()
-            finally:
-                self.span_out(_CALL_DEVICE_US)
+            self._duty = duty
+            self._act()
 
     def clutch(self, engaged):
         c = 1 if engaged else 0
         if c != self._clutch:
-            self.span_in()
-            try:
-                self._clutch = c
-                self._act()
-            finally:
-                self.span_out(_CALL_DEVICE_US)
+            self._clutch = c
+            self._act()
 
     def _act(self):
         """Record when an actuator changed, so the plant applies it at that instant."""
+        self.span_in()
+        try:
+            self._record_act()
+        finally:
+            self.span_out(_CALL_DEVICE_US)
+
+    def _record_act(self):
         t = self._now()
         if self._acts < _ACT_MAX:
             struct.pack_into("<IhB", self._req, _SYNC_HEAD + _ACT * self._acts, t,
