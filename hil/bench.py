@@ -30,7 +30,7 @@ import numpy as np
 from codegen import unixport
 from codegen.export import export_forest
 from codegen.measure import unix_march
-from hil import demo
+from hil import cost, demo
 from hil.emg_source import Replay
 from hil.rig import HEAPS
 from host import donning as dn
@@ -404,6 +404,14 @@ def table(r: dict) -> str:
             f"{_pct(q['step_emg_max_share'])}); heap peak {_pct(q['heap_peak_share'])} of "
             f"budget; emulator {h['speed_x']}x real time ({_num(h['speed_cpu_x'], '.0f')}x on "
             f"its CPU time)")
+        k = cost.FACTOR_32 if "32-bit" in x["interpreter"] else cost.FACTOR_64
+        step = c["emg_step_us"]
+        lines.append(
+            f"  on the ESP32-S3 by the cost model ({k:.0f}x this host, hil/cost.py): frame "
+            f"{pp['frame_total_us'] * k / 1000:.1f} ms = "
+            f"{_pct(pp['frame_total_us'] * k / 20000)} of its period; EMG control step "
+            + ("n/a" if step is None else
+               f"{step * k / 1000:.1f} ms = {_pct(step * k / 10000)} of its period"))
         if pp["opens"] != pp["opens_cpython"] or pp["frames"] != pp["frames_cpython"]:
             lines.append(f"warning ({x['interpreter']}): MicroPython decided OPEN on "
                          f"{pp['opens']}/{pp['frames']} frames, CPython on "
