@@ -158,7 +158,7 @@ def bench_forest(model, X: np.ndarray, work: Path) -> list[dict[str, Any]]:
                              f"{native.ARCH} code, not in the GC heap"))
         if not interp.frozen:  # core.intent (and core.modelpkg) as the image would carry them
             extra = firmware_modules(("core/__init__.py", "core/intent.py"), unix_march(interp))
-            backends = [(a, Loader({**lo.files, **extra}, lo.body, lo.name), b, c)
+            backends = [(a, Loader({**lo.files, **extra}, lo.body, lo.name, lo.setup), b, c)
                         for a, lo, b, c in backends]
         for name, loader, flash, note in backends:
             row: dict[str, Any] = {"backend": name, "interpreter": interp.label,

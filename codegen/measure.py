@@ -41,7 +41,7 @@ RESULT_TAG = "@@RESULT "
 # can itself fail on an exhausted heap and mask the result.
 RAM_SCRIPT = """\
 import gc, json, micropython, sys
-
+SETUP
 
 INFO = {}
 
@@ -148,6 +148,9 @@ class Loader:
     files: dict[str, Path]
     body: str
     name: str = "model"
+    setup: str = ""  # module-level imports of the firmware's own code, before the baseline:
+    # the model's RAM is what loading it keeps alive, not the firmware modules it goes
+    # through (core.forest's import is 1040 B of module objects, on the device at boot)
 
     def flash_bytes(self, names: Sequence[str] | None = None) -> int:
         return sum(Path(p).stat().st_size for n, p in self.files.items()
@@ -175,14 +178,14 @@ def compact_loader(forest_bin: Path, fast: bool = True, march: str | None = None
             f"    f = forest.load('forest.bin', {bool(fast)})\n"
             "    INFO['fast'] = f.fast\n"
             "    return f")  # callable like score(), with permille() for core.intent
-    return Loader(files, body, str(forest_bin))
+    return Loader(files, body, str(forest_bin), "from core import forest")
 
 
 def native_loader(path: Path) -> Loader:
     """A native model module as core.modelpkg hands it to core.intent: callable, with its
     integer permille()."""
     return Loader({"model.mpy": Path(path)}, "    import model\n    from core.modelpkg import "
-                  "_Native\n    return _Native(model)", str(path))
+                  "_Native\n    return _Native(model)", str(path), "import core.modelpkg")
 
 
 def unix_march(interp: unixport.Interpreter | None = None) -> str | None:
@@ -232,7 +235,7 @@ def firmware_modules(names: Sequence[str], march: str | None = None) -> dict[str
 def _run_mp(script: str, loader: Loader, heapsize: str, files: dict[str, str] | None = None,
             timeout: float = 120, interp: unixport.Interpreter | None = None
             ) -> subprocess.CompletedProcess[str]:
-    script = script.replace("LOAD", loader.body)
+    script = script.replace("LOAD", loader.body).replace("SETUP", loader.setup)
     with tempfile.TemporaryDirectory(prefix="mpmeasure-") as tmp:
         work = Path(tmp)
         for rel, src in loader.files.items():
