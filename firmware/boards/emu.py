@@ -275,36 +275,36 @@ class Board:
         return t
 
     def _calibrate_pins(self):
-        """CPU us x16 one emulated pin access costs here (median of 5 runs of 200)."""
+        """CPU us x16 one emulated pin access costs here: the least of 9 runs of 200 (the
+        host only ever adds time; an estimate too high would make the device look faster)."""
         cpu = self._cpu
         assert cpu is not None
         sck = self.loadcell._sck
         runs = []
-        for _ in range(5):
+        for _ in range(9):
             t = cpu.us()
             for _ in range(100):
                 sck.value(1)
                 sck.value(0)
             runs.append(((cpu.us() - t) & _CPU_MASK) << 4)
-        runs.sort()
         self.pin_calls = 0
-        return runs[2] // 200
+        return min(runs) // 200
 
     def _calibrate_spans(self):
-        """CPU us x16 an empty span costs here beyond what it times (its own calls)."""
+        """CPU us x16 an empty span costs here beyond what it times (its own calls): the
+        least of 9 runs, as for the pins."""
         cpu = self._cpu
         assert cpu is not None
         runs = []
-        for _ in range(5):
+        for _ in range(9):
             ex = self._excluded
             t = cpu.us()
             for _ in range(200):
                 self.span_in()
                 self.span_out(0)
             runs.append((((cpu.us() - t) & _CPU_MASK) - (self._excluded - ex)) << 4)
-        runs.sort()
         self._excluded = self._charged = self.spans = 0
-        return runs[2] // 200
+        return max(min(runs), 0) // 200
 
     def ticks_us(self):
         if self._dispatching:
