@@ -275,36 +275,44 @@ class Board:
         return t
 
     def _calibrate_pins(self):
-        """CPU us x16 one emulated pin access costs here: the least of 9 runs of 200 (the
-        host only ever adds time; an estimate too high would make the device look faster)."""
-        cpu = self._cpu
-        assert cpu is not None
+        """CPU us x16 one emulated pin access costs here."""
         sck = self.loadcell._sck
-        runs = []
-        for _ in range(9):
-            t = cpu.us()
+
+        def pins():
             for _ in range(100):
                 sck.value(1)
                 sck.value(0)
-            runs.append(((cpu.us() - t) & _CPU_MASK) << 4)
+
+        x16 = self._least_x16(pins)
         self.pin_calls = 0
-        return min(runs) // 200
+        return x16
 
     def _calibrate_spans(self):
-        """CPU us x16 an empty span costs here beyond what it times (its own calls): the
-        least of 9 runs, as for the pins."""
-        cpu = self._cpu
-        assert cpu is not None
-        runs = []
-        for _ in range(9):
-            ex = self._excluded
-            t = cpu.us()
+        """CPU us x16 an empty span costs here beyond what it times (its own calls)."""
+        def spans():
             for _ in range(200):
                 self.span_in()
                 self.span_out(0)
-            runs.append((((cpu.us() - t) & _CPU_MASK) - (self._excluded - ex)) << 4)
+
+        x16 = self._least_x16(spans)
         self._excluded = self._charged = self.spans = 0
-        return max(min(runs), 0) // 200
+        return x16
+
+    def _least_x16(self, two_hundred):
+        """CPU us x16 of one of the 200 operations `two_hundred()` does, beyond what it
+        excludes itself: the least of 9 runs (the host only ever adds time; an estimate too
+        high would make the device look faster)."""
+        cpu = self._cpu
+        assert cpu is not None
+        least = _CPU_MASK
+        for _ in range(9):
+            ex = self._excluded
+            t = cpu.us()
+            two_hundred()
+            run = ((cpu.us() - t) & _CPU_MASK) - (self._excluded - ex)
+            if run < least:
+                least = run
+        return (max(least, 0) << 4) // 200
 
     def ticks_us(self):
         if self._dispatching:
