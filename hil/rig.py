@@ -220,6 +220,18 @@ class Rig:
         self.faults = self.faults | bits if on else self.faults & ~bits
 
     def run(self, duration_s: float) -> RunResult:
+        # lockstep: the rig and the firmware never run at once, and a pipe write that wakes
+        # the other on a second CPU costs ~40 us in this VM (an IPI), more than a step's
+        # work; on one CPU it is a switch (make replay 43x -> 78x). The board's clock is
+        # its CPU time, so this changes only the wall time. A paced run stays free to move.
+        mask = None if self.max_speed else _pin_to_current_cpu()
+        try:
+            return self._run(duration_s)
+        finally:
+            if mask is not None:
+                os.sched_setaffinity(0, mask)
+
+    def _run(self, duration_s: float) -> RunResult:
         heap = self.heap or HEAPS[self.profile]
         console: list[str] = []
         power: _Power | None = self._power_on(heap, console, 0)  # as before: plant clock
@@ -261,6 +273,8 @@ class Rig:
         try:
             while True:
                 if power.hung:  # it will never sync again: the watchdog, or nothing
+                    if self.stopping:
+                        break
                     deadline = end_us if wdt is None else min(sum(wdt), end_us)
                     self._apply(act, deadline, trace)
                     if wdt is None or deadline >= end_us:
@@ -664,6 +678,21 @@ def _sync_end(buf: bytes) -> int | None:
     if len(buf) < at + U16.size:
         return None
     return at + U16.size + U16.unpack_from(buf, at)[0]
+
+
+def _pin_to_current_cpu() -> set[int] | None:
+    """Pin the calling thread (and the processes and threads it starts) to the CPU it is
+    on; the mask it had, to restore, or None where that cannot be done."""
+    try:
+        mask = os.sched_getaffinity(0)
+        with open("/proc/thread-self/stat") as f:  # field 39: the CPU it last ran on
+            cpu = int(f.read().rsplit(")", 1)[1].split()[36])
+        if len(mask) < 2 or cpu not in mask:
+            return None
+        os.sched_setaffinity(0, {cpu})
+    except (AttributeError, OSError, IndexError, ValueError):
+        return None
+    return mask
 
 
 def _read_some(fd: int, timeout: float, proc: subprocess.Popen, console: list[str],

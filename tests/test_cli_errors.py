@@ -121,17 +121,26 @@ def test_status_log_and_a_device_lost_mid_recording(tmp_path, make_flash, split,
 
 def test_ctrl_c_during_record_restores_the_mode_and_writes_nothing(tmp_path, make_flash,
                                                                    split, capsys):
-    import _thread
-
-    from host.devlink import DeviceLink, SerialTransport
-
     flash = make_flash("button", with_package=False, stream_raw=True)
     port = SerialPort(pty=True)
     rec = split.test
     rig = Rig(flash, Plant(PlantParams(), seed=22), Replay(rec.emg, rec.rate_hz, rec.emg_mode),
               serial=port, max_speed=1.0)
     key = _provisioned(flash, tmp_path)
-    threading.Thread(target=lambda: rig.run(14.0), daemon=True).start()
+    runner = threading.Thread(target=lambda: rig.run(14.0), daemon=True)
+    runner.start()
+    try:
+        _ctrl_c_during_record(port, key, tmp_path, capsys)
+    finally:  # the emulated device must not run on into the next tests
+        rig.stop()
+        runner.join(timeout=30)
+
+
+def _ctrl_c_during_record(port, key, tmp_path, capsys) -> None:
+    import _thread
+
+    from host.devlink import DeviceLink, SerialTransport
+
     pressed: list[float] = []
 
     def ctrl_c() -> None:
@@ -199,15 +208,24 @@ def test_record_notices_a_device_that_hangs_with_its_port_open(tmp_path, make_fl
     USB port stays, as a board's does: no read ever fails. `record` ends within about a
     second of the last frame, one line that does not nest, exit 6, nothing written. It
     once waited for the 5 s answer timeout of the request in flight (a KEEPALIVE)."""
-    from hil.rig import F_HANG
-
     flash = make_flash("button", with_package=False, stream_raw=True)
     key = _provisioned(flash, tmp_path)
     port = SerialPort(pty=True)
     rec = split.test
     rig = Rig(flash, Plant(PlantParams(), seed=23), Replay(rec.emg, rec.rate_hz, rec.emg_mode),
               serial=port, max_speed=1.0)
-    threading.Thread(target=lambda: rig.run(30.0), daemon=True).start()
+    runner = threading.Thread(target=lambda: rig.run(30.0), daemon=True)
+    runner.start()
+    try:
+        _record_while_it_hangs(rig, port, key, tmp_path, capsys)
+    finally:
+        rig.stop()
+        runner.join(timeout=30)
+
+
+def _record_while_it_hangs(rig, port, key, tmp_path, capsys) -> None:
+    from hil.rig import F_HANG
+
     hung: list[float] = []
 
     def hang() -> None:  # mid-recording: once the host is writing EMG rows (a loaded

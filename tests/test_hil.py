@@ -413,3 +413,50 @@ def test_filtered_mode_0x01_streams_at_50_hz(make_flash, split):
     assert abs(len(t) / (t[-1] - t[0]) - 50.0) < 1.0
     assert not any("BAD_PAYLOAD" in ln for ln in res.console)
     assert np.all(np.diff(tel["frame"]) == 1)
+
+
+def _children_running(exe) -> list[int]:
+    """This process's children that run the program exe."""
+    import glob
+    import os
+
+    pids: list[int] = []
+    for path in glob.glob("/proc/self/task/*/children"):
+        with open(path) as f:
+            for pid in f.read().split():
+                try:
+                    if os.path.realpath(f"/proc/{pid}/exe") == os.path.realpath(exe):
+                        pids.append(int(pid))
+                except OSError:
+                    pass
+    return pids
+
+
+@pytest.mark.parametrize("paced", [False, True])
+def test_rig_and_firmware_share_one_cpu_while_unpaced(make_flash, paced):
+    """Lockstep: an unpaced run puts the rig's thread and the firmware on the CPU the rig
+    was on (a wake-up across CPUs costs more than a step here) and gives the thread its
+    CPUs back after; a paced run (a host watching in real time) is left to the scheduler."""
+    import os
+
+    before = os.sched_getaffinity(0)
+    if len(before) < 2:
+        pytest.skip("one CPU: nothing to pin")
+    seen: list[tuple[set[int], list[set[int]]]] = []
+
+    def look(rig: Rig) -> None:
+        pids = _children_running(rig.micropython)
+        seen.append((os.sched_getaffinity(0), [os.sched_getaffinity(pid) for pid in pids]))
+
+    rig = Rig(make_flash("button"), Plant(PlantParams(), seed=1),
+              max_speed=20.0 if paced else None)
+    rig.at(0.5, look)
+    res = rig.run(1.0)
+    assert res.returncode == 0 and len(seen) == 1
+    mine, theirs = seen[0]
+    assert theirs, "the firmware process is a child of the rig"
+    if paced:
+        assert mine == before and all(m == before for m in theirs)
+    else:
+        assert len(mine) == 1 and all(m == mine for m in theirs)
+    assert os.sched_getaffinity(0) == before
