@@ -27,7 +27,10 @@ module 30 us (NimBLE's mbufs, L2CAP, HCI) and an event's way to the Python handl
 host file I/O (the console, flash appends) the flash's own times. Charged at the factor,
 that emulation made a control step ~1 ms longer than the device's (ticks_us alone: 150 us
 a call; tests/test_cost_model.py). The firmware's IRQ handlers run inside these spans and
-are charged: a span closes around them.
+are charged: a span closes around them. Nor the host's holds of the interpreter's thread
+(50 us to 30 ms, counted as running): the interpreter looks at its clock every 256 VM
+branches and every 256 heap words the collector visits, and a gap over 64 us between two
+looks is charged what the firmware's part of such a gap usually is (emutime.c).
 
 What it cannot show: flash cache misses (the esp32 port runs the VM from IRAM but
 C builtins from flash, +-30 % build to build), the NimBLE and USB tasks competing for

@@ -40,7 +40,9 @@ BOOT_FAULTS = ("LOADCELL_SILENT", "EMG_TIMEOUT")  # until tared and streaming
 WARNINGS_FAIL = ("MODEL", "PACKAGE", "MYO", "BLE", "RING_OVERFLOW", "CONFIG")
 FRAME_HZ = 50
 FRAMES_MIN_SHARE = 0.99  # of the 50 Hz frames from the first stream on
-STALL_EVERY_S = 10.0  # stall-guard gaps allowed: one per this many s of device time
+STALLS_PER_STEP_MAX = 0.05  # stall-guard gaps allowed per control step: the host's holds
+# come about one in 70 steps here; a firmware path past the guard would recur in every step,
+# frame or load-cell conversion (0.5 a step or more)
 BUSY_LOAD = 1.6  # a 1-minute load average above this: other work shared the machine
 
 
@@ -147,15 +149,16 @@ def judge(res: RunResult, hours: float | None = None) -> tuple[list[str], dict]:
     if final.get("frames", 0) < FRAMES_MIN_SHARE * want:
         fails.append(f"{final.get('frames', 0)} EMG frames, {want:.0f} expected")
     stalls = _stalls(lines)
-    if stalls[0] > res.sim_s / STALL_EVERY_S:
-        fails.append(f"{stalls[0]} host stalls left out of the clock ({stalls[1]} ms): more "
-                     f"than one per {STALL_EVERY_S:.0f} s, a firmware path, not the host")
+    if stalls[0] > STALLS_PER_STEP_MAX * steps:
+        fails.append(f"{stalls[0]} host stalls left out of the clock ({stalls[1]} ms) in "
+                     f"{steps} steps: more than {STALLS_PER_STEP_MAX} a step, a firmware "
+                     "path, not the host")
     figures = {
         "device_h": round(res.sim_s / 3600, 2), "wall_s": round(res.wall_s, 1),
         "speed_x": round(res.speed, 1), "health": health, "stop": final,
         "rig_worst_step_us": res.worst_step_us, "returncode": res.returncode,
         "work_ms": {q: res.work_percentile(q) for q in (50, 90, 99, 99.9)},
-        "stalls": stalls,
+        "stalls": stalls, "gaps": _gaps(lines),
     }
     return fails, figures
 
@@ -196,6 +199,16 @@ class _LoadWatch:
     @property
     def max(self) -> float:
         return max(self.samples)
+
+
+def _gaps(lines: list[str]) -> list[int]:
+    """The guard's histogram of gaps between looks at the clock, summed over the boots."""
+    total: list[int] = []
+    for ln in lines:
+        if ln.startswith("EMU gaps"):
+            counts = [int(x) for x in ln.rsplit(":", 1)[1].split()]
+            total = [a + b for a, b in zip(total or [0] * len(counts), counts, strict=True)]
+    return total
 
 
 def _fields(text: str) -> dict:
@@ -244,8 +257,12 @@ def main(argv: list[str] | None = None) -> int:
     pct = ", ".join(f"p{q} {v}" for q, v in fig["work_ms"].items())
     print(f"work per period (ms, on the ESP32-S3 by the cost model): {pct}, "
           f"max {fig['rig_worst_step_us'] / 1000:.1f}")
-    print(f"host stalls the cost model left out (emutime's guard): {fig['stalls'][0]}, "
-          f"{fig['stalls'][1]} ms of host CPU beyond 1 ms each")
+    print(f"host stalls the cost model left out (emutime's guard, gaps over 64 us between "
+          f"looks at the clock): {fig['stalls'][0]}, {fig['stalls'][1]} ms of host CPU")
+    if fig["gaps"]:
+        edges = [f"<{4 << i}" for i in range(len(fig["gaps"]) - 1)] + ["more"]
+        print("  gaps (host us): " + ", ".join(f"{e} {n}" for e, n in
+                                               zip(edges, fig["gaps"], strict=True)))
     for x in h:
         print(f"  {x['t_s'] / 3600:5.2f} h  heap_live {x['heap_live']:6d} B  worst "
               f"{x['worst_us']:6d} us  gc {x['worst_gc_us']:6d} us  slow {x['slow']}  "

@@ -66,37 +66,54 @@ def test_a_board_call_costs_the_device_estimate_not_its_emulation_times_the_fact
 
 GUARD = """
 import emutime
-def run():
-    a = emutime.thread_cpu_us()
-    sum(range(4000000))  # one C call, no VM branch: what a host stall looks like
-    b = emutime.thread_cpu_us()
+import micropython
+@micropython.viper
+def native(n: int) -> int:  # machine code: no look at the clock in its loop
+    s = 0
     i = 0
-    while i < 400000:  # bytecode, branching all the time: the firmware's kind of work
+    while i < n:
+        s += i ^ (s >> 3)
         i += 1
-    c = emutime.thread_cpu_us()
-    return b - a, c - b
+    return s
+def loop(n):
+    a = emutime.thread_cpu_us()
+    i = 0
+    while i < n:  # bytecode, branching all the time: the firmware's kind of work
+        i += 1
+    return emutime.thread_cpu_us() - a
+def run():
+    c = loop(400000)
+    a = emutime.thread_cpu_us()
+    native(4000000)  # no look at the clock for ms: what a host stall looks like
+    b = emutime.thread_cpu_us()
+    return b - a, c
 plain = run()
-emutime.guard(1000)
+emutime.guard(64)
+loop(100000)  # the guard learns the ordinary gaps
 guarded = run()
-print("plain=%d,%d guarded=%d,%d stalls=%d" % (plain + guarded + emutime.stalls()[:1]))
+gaps = emutime.gaps()
+print("plain=%d,%d guarded=%d,%d stalls=%d short=%d" % (
+    plain + guarded + emutime.stalls()[:1] + (sum(gaps[:4]) * 1000 // sum(gaps),)))
 """
 
 
-def test_the_stall_guard_leaves_out_a_millisecond_without_a_branch_never_bytecode():
-    """The host holds the interpreter's thread for up to tens of ms while it counts as
-    running (emutime.c); the guard leaves out what exceeds 1 ms of any stretch without a
-    VM branch. Shown with a long C call standing for the stall: charged 1 ms once armed,
-    all of it before; a loop of bytecode as long is charged either way."""
+def test_the_stall_guard_leaves_out_a_gap_without_a_look_never_bytecode():
+    """The host holds the interpreter's thread for 50 us to tens of ms while it counts as
+    running (emutime.c); once armed, the guard charges a gap of over 64 us between two
+    looks at the clock what an ordinary gap costs. Shown with a long native call standing
+    for the stall: charged in full before, a few us once armed; a loop of bytecode as long is
+    charged either way, its gaps all short."""
     proc = subprocess.run([str(MICROPYTHON), "-c", GUARD], capture_output=True, text=True,
                           timeout=120, stdin=subprocess.DEVNULL)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     f = {k: [int(x) for x in v.split(",")] for k, v in
          (w.split("=") for w in proc.stdout.split())}
     (c_plain, loop_plain), (c_guard, loop_guard) = f["plain"], f["guarded"]
-    assert c_plain > 3000, f  # the C call is long enough to test with
-    assert 1000 <= c_guard < 2000, f  # left out beyond the threshold, which stays charged
+    assert c_plain > 3000, f  # the native call is long enough to test with
+    assert 0 < c_guard < 64, f  # left out but for an ordinary gap's worth: never free
     assert f["stalls"][0] >= 1, f
     assert loop_plain > 3000 and loop_guard > loop_plain / 2, f  # bytecode: charged
+    assert f["short"][0] >= 990, f  # per mille of the gaps under 32 us
 
 
 LEAK = """
@@ -162,10 +179,11 @@ print("emulated_us=%d stalls=%d" % (b.ticks_us() - t0, b._cpu.stalls()[0]))
 """
 
 
-def test_a_long_native_call_is_charged_the_threshold_and_counted():
-    """REVIEW s17 F2a: the guard took a native routine longer than 1 ms (no VM branch)
-    off the clock entirely. It is charged the threshold, 62 ms on the device (a late
-    period, never free), and counted: the soak fails when such gaps recur."""
+def test_a_long_native_call_is_never_free_and_counted():
+    """REVIEW s17 F2a: the guard took a native routine longer than its threshold (no VM
+    branch) off the clock entirely. Charged an ordinary gap's worth, or the threshold
+    before the guard has seen any, never nothing; and counted: the soak fails when such
+    gaps recur (hil/soak.py, STALLS_PER_STEP_MAX)."""
     f = _board_script(LONG)
-    assert int(f["emulated_us"]) >= 0.9 * FACTOR * 1000, f
+    assert int(f["emulated_us"]) > 0, f
     assert int(f["stalls"]) >= 1, f

@@ -443,13 +443,14 @@ def test_rig_and_firmware_share_one_cpu_while_unpaced(make_flash, paced):
     if len(before) < 2:
         pytest.skip("one CPU: nothing to pin")
     seen: list[tuple[set[int], list[set[int]]]] = []
-
-    def look(rig: Rig) -> None:
-        pids = _children_running(rig.micropython)
-        seen.append((os.sched_getaffinity(0), [os.sched_getaffinity(pid) for pid in pids]))
-
     rig = Rig(make_flash("button"), Plant(PlantParams(), seed=1),
               max_speed=20.0 if paced else None)
+    others = set(_children_running(rig.micropython))  # other tests' rigs still running
+
+    def look(rig: Rig) -> None:
+        pids = [p for p in _children_running(rig.micropython) if p not in others]
+        seen.append((os.sched_getaffinity(0), [os.sched_getaffinity(pid) for pid in pids]))
+
     rig.at(0.5, look)
     res = rig.run(1.0)
     assert res.returncode == 0 and len(seen) == 1

@@ -41,7 +41,8 @@ _TX_MAX = const(2048)
 _RX_MAX = const(512)
 _PENDING_MAX = const(24)
 _PIN_DEVICE_US = const(2)  # one machine.Pin access on the ESP32-S3 (an estimate)
-_STALL_US = const(1000)  # CPU us without a VM branch: the host's, not the firmware's (emutime)
+_STALL_US = const(64)  # CPU us without a look at the clock: the host's, not the firmware's
+# (emutime: the firmware's gaps are a few us, 99.9 % under 32)
 _CALL_DEVICE_US = const(2)  # a board call's C side there: ticks, PWM, PCNT (an estimate)
 _FLASH_WRITE_US = const(1500)  # a small LittleFS append on the ESP32-S3's flash ...
 _FLASH_SECTOR = const(4096)  # ... and when it starts a new sector, its erase
@@ -127,6 +128,9 @@ class _Cpu:
 
     def stalls(self):
         return self._emutime.stalls() if self._emutime is not None else (0, 0)
+
+    def gaps(self):
+        return self._emutime.gaps() if self._emutime is not None else ()
 
     def us(self):
         if self._exact is not None:
@@ -664,4 +668,6 @@ class Board:
         if n and self._rx.readinto(buf, n) != n:
             if self._cpu is not None:
                 print("EMU host stalls left out: %d, %d ms" % self._cpu.stalls())
+                print("EMU gaps between looks at the clock (<4 us, <8 ... <1024, more): %s"
+                      % " ".join(str(n) for n in self._cpu.gaps()))
             raise SystemExit(0)  # the emulator powered the board off

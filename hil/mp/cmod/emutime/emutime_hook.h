@@ -12,5 +12,8 @@ void emutime_hook(void);
 
 #define MICROPY_VM_HOOK_LOOP if (--emutime_countdown == 0) { emutime_hook(); }
 #define MICROPY_VM_HOOK_RETURN MICROPY_VM_HOOK_LOOP
+// the collector's loops look too (one count a heap word or block): gc.collect is the
+// firmware's longest C call, and without looks inside it would be one long gap
+#define MICROPY_GC_HOOK_LOOP(i) MICROPY_VM_HOOK_LOOP
 
 #endif
