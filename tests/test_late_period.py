@@ -6,7 +6,8 @@ declared silent after every long period: the conversion read in the period after
 stall was aged by the stall's length, so a live HX711 looked dead and the hand was
 released in normal use. Here the event log is made to start a new sector while the hand
 is open (a phone connecting over BLE writes the line), with the cost model on (that is
-what charges the erase)."""
+what charges the erase). The line waits for the flash until the motor is no longer driven
+(core.app: the PWM would keep its duty, unwatched, through the erase)."""
 
 from __future__ import annotations
 
@@ -41,17 +42,23 @@ def _next_append_erases(rig: Rig) -> None:
 
 def test_a_flash_erase_at_the_datasheet_maximum_is_a_late_period_not_a_fault(bench):
     f = Fault("EMG use, a sector erase at 400 ms", "-", lambda r: None, "", mode="emg",
-              run_s=14.0)
+              run_s=24.0)
     rig = bench.rig(f, 1)
     rig.flash_erase_ms = ERASE_MS
     at = matrix.at_open(bench)
     rig.at(at, _next_append_erases)
     rig.at(at + 0.2, lambda r: r.host_radio.connect())  # the app logs it: that line erases
-    res = rig.run(at + 4.0)
+    res = rig.run(at + 14.0)
     records = eventlog.records(res.console)
     stop = [r.text for r in records if r.code == "STOP"]
     assert stop and _field(stop[-1], "worst_us") >= ERASE_MS * 1000, \
         "no period was late by the erase: the test did not test"
+    # the erase: the one stretch without a sync that long; the motor was off through it
+    t, duty = res.trace["t_us"], res.trace["duty"]
+    gaps = [i for i in range(1, len(t)) if t[i] - t[i - 1] >= ERASE_MS * 1000]
+    assert gaps, "no stretch of the erase's length in the trace"
+    assert all(duty[i] == 0 for i in gaps), [(t[i], duty[i]) for i in gaps]
+    assert (duty[t > (at + 0.2) * 1e6] != 0).any(), "the motor was never driven after it"
     faults = [r.text for r in records if r.code == "FAULT"
               and r.t_ms >= at * 1000]
     assert not faults, faults

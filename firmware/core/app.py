@@ -54,6 +54,7 @@ GC_EVERY = const(100)  # control periods between collections: short, bounded pau
 HEALTH_EVERY = const(60000)  # periods between HEALTH records (10 min at 100 Hz)
 RX_BUDGET = const(256)  # host-link bytes taken per period (the rest waits in the port)
 LOG_LINES_PER_STEP = const(2)  # flash appends per period after the motor was commanded
+LOG_HOLD_LINES = const(24)  # lines that wait for the motor to stop (half the log's queue)
 FULL = const(1000)  # tendon targets are permille of the stroke: fully retracted
 BOOTS_FILE = "boots"
 SECLOG_MAX = const(16384)
@@ -674,6 +675,19 @@ class App:
                            self.heap_hw, self.worst_us, self.worst_gc_us, self.slow_steps,
                            self.overruns, self.bad_payloads, self.log.lost))
 
+    def _flush_logs(self):
+        """Flash appends stall the CPU on the ESP32-S3 (milliseconds, a sector erase up to
+        400 ms at the datasheet's maximum) while the PWM keeps its duty, unwatched: never
+        with the motor driven. The lines go to the console and the link at once and wait
+        for the flash while it is; once half the queue waits, the motor stops for them
+        (the gearbox holds the tendon; the next step drives again)."""
+        if self.duty and self.log.pending() + self.seclog.pending() >= LOG_HOLD_LINES:
+            self.board.motor(0)
+            self.duty = 0
+        flash = not self.duty
+        self.log.flush(LOG_LINES_PER_STEP, flash)
+        self.seclog.flush(1, flash)
+
     def housekeeping(self):
         before = gc.mem_alloc() if hasattr(gc, "mem_alloc") else 0
         if before > self.heap_hw:
@@ -692,7 +706,7 @@ class App:
             self.started = True
             if self.mode != MODE_MAINTENANCE:  # inert there, and mpremote may take over
                 board.wdt_start(self.cfg["watchdog_ms"])
-        self.log.flush()
+        self.log.flush(flash=not self.duty)
         self.housekeeping()
         nxt = board.ticks_us()
         try:
@@ -710,8 +724,7 @@ class App:
                         self.fail(e)
                     board.wdt_feed()  # a step, or its fault path, completed
                     self.steps += 1
-                    self.log.flush(LOG_LINES_PER_STEP)
-                    self.seclog.flush(1)
+                    self._flush_logs()
                     collect = self.steps % GC_EVERY == 0
                     if collect:
                         self.housekeeping()
@@ -732,6 +745,7 @@ class App:
         except BaseException:  # power-off, Ctrl-C, a dying loop: free the hand
             board.motor(0)
             board.clutch(False)
+            self.duty = 0
             raise
         finally:
             self.log.event("I", "STOP", "steps=%d frames=%d heap_peak=%d heap_hw=%d bad=%d "
@@ -739,8 +753,9 @@ class App:
                                self.steps, self.frames, self.heap_peak, self.heap_hw,
                                self.bad_payloads, self.overruns, self.slow_steps,
                                self.worst_us, self.worst_gc_us, self.log.lost))
-            self.log.flush()
-            self.seclog.flush()
+            flash = not self.duty  # run(until=...) may end with the motor driven
+            self.log.flush(flash=flash)
+            self.seclog.flush(flash=flash)
         if self.repl_requested:
             board.repl()
 

@@ -6,7 +6,9 @@ non-wrapping uptime in ms with three decimals (core.clock), so records stay orde
 across reboots and tick wraps and can be matched to telemetry to the microsecond.
 `event` never raises and never does I/O: a fault path can always log. `flush` writes at
 most a few lines per control period (a flash append takes milliseconds on the device),
-oldest first; a queue that overflows counts what it lost and says so in the next line.
+oldest first, to the console and the link at once and to flash when the caller allows
+(not while its motor is driven: core.app); a queue that overflows counts what it lost and
+says so in the next line.
 When events.log reaches `max_bytes` it is renamed to events.old.log and a new one begun,
 so logging never stops and the flash never fills. The append itself is the board's
 (`board.append`: the emulator charges it what a flash write costs the device).
@@ -41,6 +43,7 @@ class EventLog:
         self._last = {}
         self._held = {}
         self._queue = []
+        self._unsaved = []  # out on the console and the link, waiting for the flash
         self.lost = 0  # lines dropped from a full queue (or formatting that failed)
         self.written = 0
         self.flash_errors = 0
@@ -65,7 +68,7 @@ class EventLog:
                 held = self._held.pop(code, None)
                 if held:
                     text = "%s (+%d more)" % (text, held[0])
-            if len(self._queue) >= QUEUE_MAX:
+            if len(self._queue) + len(self._unsaved) >= QUEUE_MAX:
                 self.lost += 1
                 return
             if self.lost:
@@ -77,7 +80,8 @@ class EventLog:
             self.lost += 1
 
     def pending(self):
-        return len(self._queue)
+        """Lines not yet on flash."""
+        return len(self._queue) + len(self._unsaved)
 
     def _release(self):
         """Repeats held back whose quiet window has passed are reported now, not only with
@@ -91,12 +95,15 @@ class EventLog:
                 self._last[code] = ms
                 self.event(level, code, "%s (+%d more)" % (text, count - 1))
 
-    def flush(self, max_lines=QUEUE_MAX):
-        """Write up to max_lines queued lines; returns how many were written."""
+    def flush(self, max_lines=QUEUE_MAX, flash=True):
+        """Write up to max_lines queued lines to the console and the host link and, with
+        flash, up to max_lines of those waiting to flash; returns how many went to flash.
+        flash=False (the caller's motor is driven) keeps them in RAM for later."""
         if self._held:
             self._release()
         n = 0
         q = self._queue
+        unsaved = self._unsaved
         while q and n < max_lines:
             line = q.pop(0)
             if self._console:
@@ -109,7 +116,11 @@ class EventLog:
                     self.tap(line)
                 except Exception:
                     pass  # a host link problem must not cost the event its flash copy
-            self._append(line)
+            unsaved.append(line)
+            n += 1
+        n = 0
+        while flash and unsaved and n < max_lines:
+            self._append(unsaved.pop(0))
             n += 1
         return n
 

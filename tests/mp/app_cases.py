@@ -73,6 +73,41 @@ def test_button_mode_retracts_while_held_releases_at_once():
     assert b.x < 0.5 and b.duty == 0
 
 
+def test_the_flash_is_never_written_with_the_motor_driven():
+    """A flash append stalls the ESP32-S3's CPU with the PWM at its duty (a sector erase up
+    to 400 ms): the lines wait while the motor is driven; once half the queue waits the
+    motor stops first, and drives again at the next step."""
+    b = FakeBoard(_fresh("flashdrive"))
+    app = App(b, _cfg(mode="button"))
+    _boot(app, b, 1000)
+    duty_at_append = []
+    append = b.append
+
+    def watched(path, text):
+        duty_at_append.append(b.duty)
+        return append(path, text)
+
+    b.append = watched
+    b.pressed = True
+    app.run(until=app.steps + 20)
+    assert b.duty > 0
+    written = len(duty_at_append)
+    for i in range(5):
+        app.log.event("I", "TEST", "while driven %d" % i)
+        app.run(until=app.steps + 1)
+    assert b.duty > 0 and len(duty_at_append) == written  # they wait
+    for i in range(40):
+        app.log.event("I", "TEST", "a flood %d" % i)
+        app.run(until=app.steps + 1)
+    assert len(duty_at_append) > written + 10  # half a queue: written, the motor stopped
+    assert b.duty > 0  # and driving again
+    b.pressed = False
+    app.run(until=app.steps + 300)
+    assert app.log.pending() == 0 and b.duty == 0
+    assert duty_at_append and all(d == 0 for d in duty_at_append), duty_at_append
+    assert app.log.lost == 0
+
+
 def test_non_numeric_loadcell_goes_safe_and_logs():
     b = FakeBoard(_fresh("cellnan"))
     app = App(b, _cfg(mode="button"))
