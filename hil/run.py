@@ -56,9 +56,10 @@ def judge(res: RunResult, profile: str, package_profile: str | None) -> list[str
     if boot is None or not boot.startswith(f"mode={MODE_EMG} "):
         missing.append(f"not booted in EMG mode ({boot or 'no BOOT line'}; config.json "
                        "\"mode\": \"emg\")")
-    started = next((t for t in texts if "EMG link not started" in t), None)
-    if started:
-        missing.append(started)
+    for link_ in ("EMG link not started", "host link over BLE not started"):
+        started = next((t for t in texts if link_ in t), None)
+        if started:
+            missing.append(started)
     if not seen("MYO streaming"):
         missing.append("the Myo link never came up (no MYO streaming line: armband "
                        "address, range, or the armband asleep)")

@@ -81,3 +81,23 @@ def test_make_run_fails_when_the_board_boots_in_button_mode(make_flash, capsys):
     assert "BOOT mode=1" in out, out[-600:]
     assert rc == 1 and "runs EMG control" not in out, out[-400:]
     assert "not booted in EMG mode" in out.strip().splitlines()[-1]
+
+
+def test_make_run_fails_when_the_ble_host_link_is_not_started(tmp_path, image, split,
+                                                              esp32_package):
+    """The esp32 profile is BLE central, host link and model: a board whose host link did
+    not start (its buffers refused, E BLE ... not started) once passed as "runs EMG
+    control" (REVIEW helper-23, at a 48 KiB heap). The run's own record, with that line."""
+    from hil import run
+
+    conf = demo.device_config(PlantParams(), stroke_mm=20.0)
+    flash = install_emulated(image, tmp_path / "flash", esp32_package.dir, conf)
+    rec = split.test
+    rig = Rig(flash, Plant(PlantParams(), seed=0),
+              Replay(rec.emg, rec.rate_hz, rec.emg_mode, loop=True), profile="esp32")
+    res = rig.run(6.0)
+    assert run.judge(res, "esp32", "esp32") == []
+    boot = next(ln for ln in res.console if " BOOT " in ln).split(" ", 1)[0]
+    res.console.append(f"{boot} E BLE host link over BLE not started: MemoryError()")
+    why = run.judge(res, "esp32", "esp32")
+    assert any("host link over BLE not started" in w for w in why), why

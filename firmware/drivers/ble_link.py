@@ -46,6 +46,9 @@ class BleLink:
         self._flags = 0  # IRQ -> task: 1 connected, 2 disconnected, 4 secured
         self.notify_failed = 0  # frames cut short: the stack had no buffer (best effort)
         self.link = None  # core.link.Link, attached by the app
+        self._chunks = []  # the last frame's ATT-sized views, and what they are of
+        self._chunked = None
+        self._chunked_n = 0
         ble.gap_advertise(_ADV_INTERVAL_US, self._adv)
 
     def irq(self, event, data):
@@ -110,13 +113,24 @@ class BleLink:
         if self.conn < 0 or not self.secure:
             return 0
         n = len(data)
+        chunks = self._chunks
+        if data is not self._chunked or n != self._chunked_n:
+            # a view per chunk allocates: kept for the next frame, which core.link writes
+            # from the same view of its buffer (telemetry at 50 Hz)
+            chunks = _views(data, n)
+            self._chunks, self._chunked, self._chunked_n = chunks, data, n
         try:
-            for i in range(0, n, _CHUNK):
-                self._ble.gatts_notify(self.conn, self._tx_h, data[i:i + _CHUNK])
+            for c in chunks:
+                self._ble.gatts_notify(self.conn, self._tx_h, c)
         except OSError:
             self.notify_failed += 1
             return 0
         return n
+
+
+def _views(data, n):
+    # not inline in write: a comprehension there would box `data` in a cell every call
+    return [data[i:i + _CHUNK] for i in range(0, n, _CHUNK)]
 
 
 def _adv_payload(name, service):

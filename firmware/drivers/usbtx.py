@@ -8,7 +8,7 @@ something else drains it with `take`: a writer thread on the device (it may bloc
 GIL is released while it waits), the lockstep sync in the emulator.
 
 One producer, one consumer: each side moves only its own position, so the ring needs no
-lock under the GIL. `put` allocates nothing unless a message wraps the ring's end.
+lock under the GIL. `put` allocates nothing, also where a message wraps the ring's end.
 """
 
 
@@ -36,11 +36,17 @@ class TxRing:
         i = w % size
         if i + n <= size:
             buf[i:i + n] = data  # one memcpy, no slice of the source
-        else:  # wraps: rare, two copies
-            first = size - i
-            mv = memoryview(data)
-            buf[i:size] = mv[:first]
-            buf[0:n - first] = mv[first:]
+        else:  # wraps (one message in size / n): byte by byte, as a view of data allocates
+            j = 0
+            while i < size:
+                buf[i] = data[j]
+                i += 1
+                j += 1
+            i = 0
+            while j < n:
+                buf[i] = data[j]
+                i += 1
+                j += 1
         self._w = (w + n) % (2 * size)
         return n
 

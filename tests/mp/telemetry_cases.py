@@ -8,6 +8,7 @@ from fakeboard import LCG
 from frames_cases import _encoders, _native
 
 from core import frames, link, telemetry
+from drivers.ble_link import BleLink
 from drivers.usbtx import TxRing
 
 
@@ -105,3 +106,88 @@ def test_telemetry_frame_into_the_usb_ring_with_heap_locked():
     assert n == 2 + telemetry.SIZE and d.body[:2] == bytes((link.VERSION, link.TELEMETRY))
     rec = telemetry.unpack(bytes(d.body[2:n]))
     assert rec[1] == 39 and rec[12:] == (812, 1040, 96, 65535, 5120, 0, 0, 2600)
+
+
+def _frames_locked(ln, ring, tel, f, count, drain):
+    micropython.heap_lock()
+    try:
+        for i in range(count):
+            wire = ln.send(link.TELEMETRY, tel.pack(
+                20000 * i, i, 512, 1030, 1, 0, 0x10, 2006 + i, 438000, 512 - i, 3, 0, f))
+            if drain:
+                ring.drop(ring.used())
+    finally:
+        micropython.heap_unlock()
+    return wire
+
+
+def test_telemetry_wrapping_the_usb_ring_allocates_nothing():
+    """Hours of frames wrap the ring every size / 48 frames: the wrap copies without a
+    view (a view of the message and two slices of it were 48 B each time), and the bytes
+    come out as they went in."""
+    tel = telemetry.Telemetry(200.535, 21894.0)
+    f = array("l", [812, 1040, 96, 70000, 5120, 0, -3, 2600])
+    ring = TxRing(1000)  # 1000 / 48: a wrap every 21 frames, at every offset in turn
+    ln = link.Link("usb", ring.put, None, None, True)
+    ln.send(link.TELEMETRY, tel.buf)
+    ring.drop(ring.used())
+    wire = _frames_locked(ln, ring, tel, f, 500, True)
+    assert ring.dropped == 0
+    while ring._w % ring.size + len(wire) <= ring.size:  # up to a frame that wraps
+        ln.send(link.TELEMETRY, tel.buf)
+        ring.drop(ring.used())
+    wire = _frames_locked(ln, ring, tel, f, 1, False)
+    out = bytearray(len(wire))
+    assert ring.take(out, len(out)) == len(wire) and bytes(out) == bytes(wire)
+
+
+class _Stack:
+    """A BLE stack's GATT server side: what gatts_notify was given."""
+
+    def __init__(self):
+        self.sent = bytearray(2048)
+        self.n = 0
+
+    def config(self, **kw):
+        pass
+
+    def gatts_register_services(self, services):
+        return ((1, 2),)
+
+    def gap_advertise(self, interval, adv):
+        pass
+
+    def gatts_notify(self, conn, handle, data):
+        n = len(data)
+        self.sent[self.n:self.n + n] = data
+        self.n += n
+
+
+class _Bt:
+    def UUID(self, s):
+        return s
+
+
+def test_telemetry_to_a_bonded_ble_host_allocates_nothing():
+    """The same frame to a bonded host over BLE, in ATT-sized notifies: a view per chunk
+    was 16 B each, three a frame, at 50 Hz."""
+    tel = telemetry.Telemetry(200.535, 21894.0)
+    f = array("l", [812, 1040, 96, 70000, 5120, 0, -3, 2600])
+    stack = _Stack()
+    server = BleLink(_Bt(), stack, "orthosis", None)
+    server.conn, server.secure = 0, True
+    ring = TxRing(4096)
+    ln = link.Link("usb", ring.put, None, None, True)
+    server.write(ln.send(link.TELEMETRY, tel.buf))  # the first frame makes the views
+    stack.n = 0
+    micropython.heap_lock()
+    try:
+        for i in range(20):
+            wire = ln.send(link.TELEMETRY, tel.pack(
+                20000 * i, i, 512, 1030, 1, 0, 0x10, 2006 + i, 438000, 512 - i, 3, 0, f))
+            ring.drop(ring.used())
+            assert server.write(wire) == len(wire)
+    finally:
+        micropython.heap_unlock()
+    assert stack.n == 20 * len(wire)
+    assert bytes(stack.sent[stack.n - len(wire):stack.n]) == bytes(wire)
