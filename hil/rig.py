@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import binascii
 import bisect
+import fcntl
 import heapq
 import os
 import re
@@ -222,14 +223,16 @@ class Rig:
     def run(self, duration_s: float) -> RunResult:
         # lockstep: the rig and the firmware never run at once, and a pipe write that wakes
         # the other on a second CPU costs ~40 us in this VM (an IPI), more than a step's
-        # work; on one CPU it is a switch (make replay 43x -> 78x). The board's clock is
-        # its CPU time, so this changes only the wall time. A paced run stays free to move.
-        mask = None if self.max_speed else _pin_to_current_cpu()
+        # work; on one CPU it is a switch (make replay on an idle machine: 43-46x real
+        # time unpinned, 69-78x pinned). The board's clock is its CPU time, so this changes
+        # only the wall time. Rigs at once claim a CPU each; a paced run stays free to move.
+        pinned = None if self.max_speed else _pin_to_a_free_cpu()
         try:
             return self._run(duration_s)
         finally:
-            if mask is not None:
-                os.sched_setaffinity(0, mask)
+            if pinned is not None:
+                os.sched_setaffinity(0, pinned[0])
+                os.close(pinned[1])  # the CPU's claim
 
     def _run(self, duration_s: float) -> RunResult:
         heap = self.heap or HEAPS[self.profile]
@@ -680,19 +683,30 @@ def _sync_end(buf: bytes) -> int | None:
     return at + U16.size + U16.unpack_from(buf, at)[0]
 
 
-def _pin_to_current_cpu() -> set[int] | None:
-    """Pin the calling thread (and the processes and threads it starts) to the CPU it is
-    on; the mask it had, to restore, or None where that cannot be done."""
+def _pin_to_a_free_cpu() -> tuple[set[int], int] | None:
+    """Pin the calling thread (and the processes and threads it starts) to one CPU no
+    other rig has claimed, the one it is on if it can; returns the mask it had, to
+    restore, and the claim (a file descriptor holding a lock) to close after; None where
+    every CPU is claimed or pinning cannot be done (the run goes on unpinned)."""
     try:
         mask = os.sched_getaffinity(0)
         with open("/proc/thread-self/stat") as f:  # field 39: the CPU it last ran on
             cpu = int(f.read().rsplit(")", 1)[1].split()[36])
-        if len(mask) < 2 or cpu not in mask:
-            return None
-        os.sched_setaffinity(0, {cpu})
     except (AttributeError, OSError, IndexError, ValueError):
         return None
-    return mask
+    if len(mask) < 2:
+        return None
+    for c in sorted(mask, key=lambda c: c != cpu):
+        fd = os.open(os.path.join(tempfile.gettempdir(), f"orthosis-rig-cpu{c}.lock"),
+                     os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            os.sched_setaffinity(0, {c})
+        except OSError:
+            os.close(fd)
+            continue
+        return mask, fd
+    return None
 
 
 def _read_some(fd: int, timeout: float, proc: subprocess.Popen, console: list[str],

@@ -461,3 +461,32 @@ def test_rig_and_firmware_share_one_cpu_while_unpaced(make_flash, paced):
     else:
         assert len(mine) == 1 and all(m == mine for m in theirs)
     assert os.sched_getaffinity(0) == before
+
+
+def test_rigs_at_once_take_a_cpu_each(make_flash):
+    """Two unpaced runs at the same time (two tests, two terminals) claim different CPUs:
+    pinned to the same one, they shared it while the other idled (REVIEW helper-23)."""
+    import os
+    import threading
+
+    if len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("one CPU: nothing to pin")
+    both = threading.Barrier(2, timeout=60)
+    seen: list[set[int]] = []
+
+    def look(rig: Rig) -> None:
+        both.wait()  # the two runs overlap here
+        seen.append(os.sched_getaffinity(0))
+        both.wait()
+
+    rigs = [Rig(make_flash("button"), Plant(PlantParams(), seed=k)) for k in (1, 2)]
+    for rig in rigs:
+        rig.at(0.5, look)
+    out: list[RunResult] = []
+    runners = [threading.Thread(target=lambda r=r: out.append(r.run(1.0))) for r in rigs]
+    for t in runners:
+        t.start()
+    for t in runners:
+        t.join(timeout=120)
+    assert len(out) == 2 and all(r.returncode == 0 for r in out)
+    assert len(seen) == 2 and all(len(m) == 1 for m in seen) and seen[0] != seen[1], seen

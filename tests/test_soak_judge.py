@@ -98,6 +98,10 @@ def test_no_emg_frames_or_a_short_run_fails(tmp_path: Path) -> None:
     assert any("tared" in f for f in _judge(tmp_path, _soak_log(_BOOT[:1])))
 
 
-def test_stalls_left_out_beyond_one_per_10_s_fail(tmp_path: Path) -> None:
-    fails = _judge(tmp_path, _soak_log(_BOOT), ("EMU host stalls left out: 90000, 2400000 ms",))
+def test_stalls_left_out_beyond_one_in_20_steps_fail(tmp_path: Path) -> None:
+    """24 x 60000 steps: a firmware path past the guard in every 16th step fails, the
+    host's holds (one in 70 steps here) do not."""
+    fails = _judge(tmp_path, _soak_log(_BOOT), ("EMU host stalls left out: 90000, 2400 ms",))
     assert any("stalls" in f for f in fails)
+    fails = _judge(tmp_path, _soak_log(_BOOT), ("EMU host stalls left out: 20000, 900 ms",))
+    assert not any("stalls" in f for f in fails), fails

@@ -40,6 +40,7 @@ _REQ_MAX = const(512)
 _TX_MAX = const(2048)
 _RX_MAX = const(512)
 _PENDING_MAX = const(24)
+_EV_SLOT = const(40)  # an event's bytes kept in place: a notification is 20, a scan 40
 _PIN_DEVICE_US = const(2)  # one machine.Pin access on the ESP32-S3 (an estimate)
 _STALL_US = const(64)  # CPU us without a look at the clock: the host's, not the firmware's
 # (emutime: the firmware's gaps are a few us, 99.9 % under 32)
@@ -148,11 +149,11 @@ class _Cpu:
         return v
 
 
-def _irq(bluetooth, event, data):
+def _irq(bluetooth, event, data, n):
     """One event to the firmware's handler. An exception there is the device's
     modbluetooth's to handle: printed, and the handler disabled (invoke_irq_handler)."""
     try:
-        bluetooth._dispatch(event, data, len(data))
+        bluetooth._dispatch(event, data, n)
     except Exception as e:
         print("Unhandled exception in IRQ callback handler")
         import sys
@@ -237,9 +238,18 @@ class Board:
         self._in = bytearray(_RX_MAX)
         self._in_len = 0
         self._in_pos = 0
-        # radio events of the coming period, delivered when the clock passes them
+        # radio events of the coming period, delivered when the clock passes them. Their
+        # bytes stay in a slot of one buffer, reused as the device's stack reuses its
+        # event buffer (what the handler is given is valid while it runs), so that the
+        # emulation adds no garbage of its own to the firmware's heap figures
         self._pend_t = [0] * _PENDING_MAX
-        self._pend: list = [None] * _PENDING_MAX
+        self._pend_ev = [0] * _PENDING_MAX
+        self._pend_len = [0] * _PENDING_MAX
+        self._pend_slot = [0] * _PENDING_MAX
+        self._pend: list = [None] * _PENDING_MAX  # an event too big for a slot: its bytes
+        pool = memoryview(bytearray(_PENDING_MAX * _EV_SLOT))
+        self._slots = [pool[i * _EV_SLOT:(i + 1) * _EV_SLOT] for i in range(_PENDING_MAX)]
+        self._slot_next = 0
         self._pend_n = 0
         self._pend_i = 0
         self._dispatching = False
@@ -525,14 +535,31 @@ class Board:
                 if ticks.diff(t_ev, t) > 0:
                     break
                 self._pend_i += 1
-                ev = self._pend[i]
-                self._pend[i] = None
                 self._irq_t = t_ev if ticks.diff(t_ev, now) > 0 else now
                 depth = self._suspend()
                 try:
-                    _irq(bluetooth, ev[0], ev[1])
+                    self._fire(bluetooth, i)
                 finally:
                     self._resume(depth)
+        finally:
+            self._dispatching = False
+
+    def _fire(self, bluetooth, i):
+        big = self._pend[i]
+        if big is not None:
+            self._pend[i] = None
+            _irq(bluetooth, self._pend_ev[i], big, len(big))
+        else:
+            _irq(bluetooth, self._pend_ev[i], self._slots[self._pend_slot[i]],
+                 self._pend_len[i])
+
+    def _fire_now(self, t_ev, event, n):
+        import bluetooth
+
+        self._dispatching = True
+        try:
+            self._irq_t = t_ev
+            _irq(bluetooth, event, self._body, n)
         finally:
             self._dispatching = False
 
@@ -555,6 +582,9 @@ class Board:
         k = 0
         for i in range(self._pend_i, self._pend_n):
             self._pend_t[k] = self._pend_t[i]
+            self._pend_ev[k] = self._pend_ev[i]
+            self._pend_len[k] = self._pend_len[i]
+            self._pend_slot[k] = self._pend_slot[i]
             self._pend[k] = self._pend[i]
             k += 1
         for i in range(k, self._pend_n):
@@ -623,37 +653,42 @@ class Board:
             self._dout.bit = 0
         self._compact()
         body = self._body
-        now_events = []
         for _ in range(n_events):
             self._read_into(body, 7)
-            t_ev, event, n = struct.unpack_from("<IBH", body)
-            self._read_into(body, n)
-            if ticks.diff(t_ev, t_now) <= 0:
-                now_events.append((t_ev, event, bytes(body[:n])))
-            elif self._pend_n < _PENDING_MAX:
-                self._pend_t[self._pend_n] = t_ev
-                self._pend[self._pend_n] = (event, bytes(body[:n]))
-                self._pend_n += 1
+            t_ev = (body[0] | body[1] << 8 | body[2] << 16 | body[3] << 24) & _MASK
+            event = body[4]
+            n = body[5] | body[6] << 8
+            if ticks.diff(t_ev, t_now) <= 0:  # it fired in the sleep: its IRQ runs now, at
+                self._read_into(body, n)  # its own time (the older pending ones are later)
+                self._fire_now(t_ev, event, n)
+                continue
+            k = self._pend_n
+            if k >= _PENDING_MAX:  # more than the stack holds: lost, as on a full queue
+                self._read_into(body, n)
+                continue
+            self._pend_t[k] = t_ev
+            self._pend_ev[k] = event
+            self._pend_len[k] = n
+            if n <= _EV_SLOT:
+                slot = self._slot_next  # round robin: a slot's last event was delivered
+                self._slot_next = (slot + 1) % _PENDING_MAX
+                self._pend_slot[k] = slot
+                self._read_into(self._slots[slot], n)
+            else:
+                self._read_into(body, n)
+                self._pend[k] = bytes(body[:n])
+            self._pend_n = k + 1
         self._read_into(body, 2)
-        n_rx = struct.unpack_from("<H", body)[0]
+        n_rx = body[0] | body[1] << 8
         if self._in_pos >= self._in_len:
             self._in_pos = self._in_len = 0
         room_in = len(self._in) - self._in_len
         take = n_rx if n_rx <= room_in else room_in
-        self._read_into(memoryview(self._in)[self._in_len:], take)
+        if take:
+            self._read_into(memoryview(self._in)[self._in_len:], take)
         self._in_len += take
         if n_rx > take:  # the room sent with the sync is all the rig may send
             raise SystemExit("emulator link: %d USB bytes for %d of room" % (n_rx, take))
-        if now_events:
-            import bluetooth
-
-            self._dispatching = True
-            try:
-                for t_ev, event, data in now_events:
-                    self._irq_t = t_ev  # the IRQ fires at the event's own time, in the sleep
-                    _irq(bluetooth, event, data)
-            finally:
-                self._dispatching = False
         self._base = self._mono = t_now
         self._excluded = self._charged = 0
         self._depth = 0  # a span an exception left open ends here

@@ -368,6 +368,13 @@ _EVENTS = {
 }
 
 
+# a notification's handler arguments: the device's modbluetooth builds them on the stack
+# over its own event buffer (invoke_irq_handler), so the steady stream of them costs the
+# heap nothing, and what a handler keeps of them is overwritten by the next event
+_EVENT_DATA = bytearray(48)
+_NOTIFY_ARGS = {}  # (length, conn, handle) -> (conn, handle, a view of _EVENT_DATA)
+
+
 def _dispatch(event, buf, n):
     """Called by the link with one encoded IRQ event (layouts in hil/myo.py)."""
     ble = _ble
@@ -378,11 +385,31 @@ def _dispatch(event, buf, n):
         return
     _span_in()
     try:
-        handler, data = _decode(ble, event, buf, n)
+        data = None
+        if (event == 18 or event == 19 or event == 15) and buf[1] == 0:
+            data = _notify_args(buf, n)
+        handler = ble._handler
+        if data is None:
+            handler, data = _decode(ble, event, buf, n)
     finally:
         _span_out(_IRQ_DEVICE_US)
     if handler is not None:
         handler(event, data)
+
+
+def _notify_args(buf, n):
+    """(conn, value_handle, data) over _EVENT_DATA, made once per length and handle."""
+    m = n - 4
+    if m > len(_EVENT_DATA):
+        return None
+    for j in range(m):  # no view of buf: one would be garbage
+        _EVENT_DATA[j] = buf[4 + j]
+    key = (m << 24) | (buf[0] << 16) | buf[2] | (buf[3] << 8)  # < 2**30: a small int
+    args = _NOTIFY_ARGS.get(key)
+    if args is None:
+        args = _NOTIFY_ARGS[key] = (buf[0], buf[2] | (buf[3] << 8),
+                                    memoryview(_EVENT_DATA)[:m])
+    return args
 
 
 def _decode(ble, event, buf, n):
