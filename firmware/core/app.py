@@ -155,6 +155,7 @@ class App:
         self.overruns = 0
         self.worst_us = 0  # longest period's work (step, log, ...), on the board's own clock
         self.worst_gc_us = 0  # ... of a period that also collected garbage
+        self._gc_late = -1  # periods a due collection has waited (-1: none due)
         self.slow_steps = 0  # periods whose work outlasted the period (collections aside)
         self.started = False
         self.repl_requested = False  # maintenance: leave the loop for the REPL (service)
@@ -680,13 +681,13 @@ class App:
         400 ms at the datasheet's maximum) while the PWM keeps its duty, unwatched: never
         with the motor driven. The lines go to the console and the link at once and wait
         for the flash while it is; once half the queue waits, the motor stops for them
-        (the gearbox holds the tendon; the next step drives again)."""
+        (the gearbox holds the tendon; the next step drives again). Returns the lines
+        written to flash."""
         if self.duty and self.log.pending() + self.seclog.pending() >= LOG_HOLD_LINES:
             self.board.motor(0)
             self.duty = 0
         flash = not self.duty
-        self.log.flush(LOG_LINES_PER_STEP, flash)
-        self.seclog.flush(1, flash)
+        return self.log.flush(LOG_LINES_PER_STEP, flash) + self.seclog.flush(1, flash)
 
     def housekeeping(self):
         before = gc.mem_alloc() if hasattr(gc, "mem_alloc") else 0
@@ -724,10 +725,17 @@ class App:
                         self.fail(e)
                     board.wdt_feed()  # a step, or its fault path, completed
                     self.steps += 1
-                    self._flush_logs()
-                    collect = self.steps % GC_EVERY == 0
+                    wrote = self._flush_logs()
+                    if self.steps % GC_EVERY == 0 and self._gc_late < 0:
+                        self._gc_late = 0  # due; late while it waits
+                    # a collection never shares a period with a flash write (an erase alone
+                    # is 45 ms), unless it has waited GC_EVERY periods for one without
+                    collect = self._gc_late >= 0 and (not wrote or self._gc_late >= GC_EVERY)
                     if collect:
+                        self._gc_late = -1
                         self.housekeeping()
+                    elif self._gc_late >= 0:
+                        self._gc_late += 1
                     if self.steps % HEALTH_EVERY == 0:
                         self._health()
                     took = ticks.diff(board.ticks_us(), now)  # all of this period's work

@@ -108,6 +108,56 @@ def test_the_flash_is_never_written_with_the_motor_driven():
     assert app.log.lost == 0
 
 
+def _watch_collections_and_appends(app, b):
+    marks = {"gc": [], "flash": bytearray(1200)}  # flash: a mark per step (little heap)
+    append, housekeeping = b.append, app.housekeeping
+
+    def watched_append(path, text):
+        marks["flash"][app.steps] = 1
+        return append(path, text)
+
+    def watched_housekeeping():
+        marks["gc"].append(app.steps)
+        housekeeping()
+
+    b.append = watched_append
+    app.housekeeping = watched_housekeeping
+    return marks
+
+
+def test_a_collection_never_shares_a_period_with_a_flash_write():
+    """A sector erase is 45 ms and a collection of the heap several: the two in one
+    period made the soak's worst collection period 45 ms (limit 30). A due collection
+    waits for a period without a flash write, at most GC_EVERY periods."""
+    from core.app import GC_EVERY
+
+    b = FakeBoard(_fresh("gcflash"))
+    app = App(b, _cfg(mode="button"))
+    _boot(app, b, 1000)
+    b.record = False  # 800 periods of duties: heap this test does not need
+    marks = _watch_collections_and_appends(app, b)
+    step = app.step
+    flood = [False]
+
+    def logging_step(now):
+        step(now)
+        if flood[0] or (app.steps + 1) % GC_EVERY == 0:  # with the collection due
+            app.log.event("I", "TEST", "a line")
+
+    app.step = logging_step
+    start = app.steps
+    app.run(until=start + 3 * GC_EVERY + 5)
+    gc_at = [n for n in marks["gc"] if n > start]
+    assert len(gc_at) == 3 and any(marks["flash"][start:]), gc_at
+    assert not any(marks["flash"][n] for n in gc_at), gc_at
+    flood[0] = True  # every period writes: the collection waits GC_EVERY, no more
+    start = app.steps
+    app.run(until=start + 5 * GC_EVERY)
+    gc_at = [n for n in marks["gc"] if n > start]
+    gaps = [b2 - a2 for a2, b2 in zip(gc_at, gc_at[1:])]
+    assert len(gc_at) >= 2 and max(gaps) <= 2 * GC_EVERY, gc_at
+
+
 def test_non_numeric_loadcell_goes_safe_and_logs():
     b = FakeBoard(_fresh("cellnan"))
     app = App(b, _cfg(mode="button"))
