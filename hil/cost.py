@@ -30,7 +30,13 @@ a call; tests/test_cost_model.py). The firmware's IRQ handlers run inside these 
 are charged: a span closes around them. Nor the host's holds of the interpreter's thread
 (50 us to 30 ms, counted as running): the interpreter looks at its clock every 256 VM
 branches and every 256 heap words the collector visits, and a gap over 64 us between two
-looks is charged what the firmware's part of such a gap usually is (emutime.c).
+looks is charged what the firmware's part of such a gap usually is (emutime.c). The price:
+one C call or native routine of the firmware's longer than 64 us here (4 ms on the board)
+is charged as little (review: sorted() of 20000 items, 465 ms, was charged 67 us; a viper
+forest walk of 1023 trees of depth 20, 107 us, 15 us). The firmware's per-frame native
+code takes 0.5 to 3 us, and a path past the guard in every step or frame would fail the
+soak (one stall in 20 steps at most); a rare long call (a config save, ~1.2 ms here) is
+charged most of its cost, its system calls cut into short gaps.
 
 What it cannot show: flash cache misses (the esp32 port runs the VM from IRAM but
 C builtins from flash, +-30 % build to build), the NimBLE and USB tasks competing for

@@ -697,8 +697,11 @@ def _pin_to_a_free_cpu() -> tuple[set[int], int] | None:
     if len(mask) < 2:
         return None
     for c in sorted(mask, key=lambda c: c != cpu):
-        fd = os.open(os.path.join(tempfile.gettempdir(), f"orthosis-rig-cpu{c}.lock"),
-                     os.O_RDWR | os.O_CREAT, 0o666)
+        try:  # another user's claim files: not ours to lock, so not pinned
+            fd = os.open(os.path.join(tempfile.gettempdir(), f"orthosis-rig-cpu{c}.lock"),
+                         os.O_RDWR | os.O_CREAT, 0o666)
+        except OSError:
+            continue
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             os.sched_setaffinity(0, {c})

@@ -134,6 +134,7 @@ class App:
         self.ble_server = None
         self.ble = None
         self.duty = 0
+        atomic.before_write = self._stop_for_flash  # the motor stops for them
         self.clutch = False  # engaged: the motor holds the spool (board starts it open)
         self.override = False  # button held in EMG mode
         self.host_share = 0  # host-commanded target, permille of the stroke
@@ -683,11 +684,17 @@ class App:
         for the flash while it is; once half the queue waits, the motor stops for them
         (the gearbox holds the tendon; the next step drives again). Returns the lines
         written to flash."""
-        if self.duty and self.log.pending() + self.seclog.pending() >= LOG_HOLD_LINES:
-            self.board.motor(0)
-            self.duty = 0
+        if self.log.pending() + self.seclog.pending() >= LOG_HOLD_LINES:
+            self._stop_for_flash()
         flash = not self.duty
         return self.log.flush(LOG_LINES_PER_STEP, flash) + self.seclog.flush(1, flash)
+
+    def _stop_for_flash(self):
+        """Before a flash write (these lines; core.atomic's files: config, key, counters,
+        written from the step too): the motor stops; the next step drives again."""
+        if self.duty:
+            self.board.motor(0)
+            self.duty = 0
 
     def housekeeping(self):
         before = gc.mem_alloc() if hasattr(gc, "mem_alloc") else 0

@@ -3,11 +3,22 @@
 LittleFS (the ESP32 port's filesystem) and POSIX both rename atomically, so a power cut
 leaves either the old file or the new one, never a torn mix. A write that reads back
 wrong (a full or failing flash) is removed and raises OSError: the old file stays.
+
+A flash write stalls the ESP32-S3's CPU (a sector erase up to 400 ms) while the PWM keeps
+its duty: `before_write` (the app's, core.app) is called first and stops the motor.
 """
 import os
 
 
+def _nothing():
+    pass
+
+
+before_write = _nothing  # called before each write (it must not raise)
+
+
 def write(path, data):
+    before_write()
     tmp = path + ".new"
     try:
         with open(tmp, "wb") as f:

@@ -116,9 +116,11 @@ class BleLink:
         chunks = self._chunks
         if data is not self._chunked or n != self._chunked_n:
             # a view per chunk allocates: kept for the next frame, which core.link writes
-            # from the same view of its buffer (telemetry at 50 Hz)
+            # from the same view of its buffer (telemetry at 50 Hz); slices of bytes or a
+            # bytearray are copies, so only a memoryview's are kept
             chunks = _views(data, n)
-            self._chunks, self._chunked, self._chunked_n = chunks, data, n
+            if type(data) is memoryview:
+                self._chunks, self._chunked, self._chunked_n = chunks, data, n
         try:
             for c in chunks:
                 self._ble.gatts_notify(self.conn, self._tx_h, c)

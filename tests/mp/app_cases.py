@@ -3,7 +3,7 @@ import os
 
 from fakeboard import FakeBoard, cfg, fresh
 
-from core import auth, faults, frames, link, myo, release
+from core import auth, faults, frames, link, myo, release, service
 from core.app import MODE_BUTTON, MODE_EMG, App
 
 _cfg = cfg
@@ -156,6 +156,14 @@ def test_a_collection_never_shares_a_period_with_a_flash_write():
     gc_at = [n for n in marks["gc"] if n > start]
     gaps = [b2 - a2 for a2, b2 in zip(gc_at, gc_at[1:])]
     assert len(gc_at) >= 2 and max(gaps) <= 2 * GC_EVERY, gc_at
+    _release(app)
+
+
+def _release(app):
+    """core.atomic's hook holds the last App: let this one go (a 192 KiB heap)."""
+    from core import atomic
+
+    atomic.before_write = atomic._nothing
 
 
 def test_non_numeric_loadcell_goes_safe_and_logs():
@@ -502,3 +510,55 @@ def test_an_unauthenticated_keepalive_is_refused_and_renews_nothing():
     assert len(naks) >= 14, naks
     assert set(naks) == {(link.NAK, link.R_MALFORMED), (link.NAK, link.R_UNAUTH)}, naks
     assert a.rejected - rejected == len(naks)
+
+
+def _watch_files(b):
+    """(file, duty) at each file core.atomic replaces on flash, from its open for writing."""
+    from core import atomic
+
+    seen = []
+
+    def watched(path, mode="r"):
+        if "w" in mode:
+            seen.append((path.split("/")[-1], b.duty))
+        return open(path, mode)
+
+    atomic.open = watched
+    return seen
+
+
+def _unwatch_files():
+    from core import atomic
+
+    del atomic.open
+
+
+def _driving(name):
+    b = FakeBoard(_fresh(name))
+    app = App(b, _cfg(mode="button"))
+    _boot(app, b, 1000)
+    b.record = False
+    b.pressed = True
+    app.run(until=app.steps + 20)
+    assert b.duty > 0
+    return b, app
+
+
+def test_a_config_set_while_driven_stops_the_motor_before_the_flash_write():
+    """REVIEW helper-24: the host's CONFIG_SET (and the Myo's address, a calibration or a
+    donning finishing, a key provisioned) replaced config.json from inside the step with
+    the PWM at the last period's duty; core.atomic now stops the motor first."""
+    import json
+
+    b, app = _driving("cfgdriven")
+    seen = _watch_files(b)
+    try:
+        body = json.dumps({"l_open": 600}).encode()
+        service.handle(app, app.usb, link.CONFIG_SET, body, 0, len(body))
+        app._remember_myo(b"\x01\x02\x03\x04\x05\x06")  # what myo.poll calls, in the step
+    finally:
+        _unwatch_files()
+    assert seen and all(d == 0 for _, d in seen), seen
+    app.run(until=app.steps + 5)
+    assert b.duty > 0  # and it drives again
+    _release(app)

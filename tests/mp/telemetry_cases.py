@@ -191,3 +191,16 @@ def test_telemetry_to_a_bonded_ble_host_allocates_nothing():
         micropython.heap_unlock()
     assert stack.n == 20 * len(wire)
     assert bytes(stack.sent[stack.n - len(wire):stack.n]) == bytes(wire)
+
+
+def test_the_ble_host_link_sends_what_a_reused_bytearray_holds_now():
+    """A view is kept for the next frame, a copy is not (REVIEW helper-24: the slices of a
+    bytearray written twice at one length sent its old bytes the second time)."""
+    stack = _Stack()
+    server = BleLink(_Bt(), stack, "orthosis", None)
+    server.conn, server.secure = 0, True
+    frame = bytearray(b"A" * 50)
+    server.write(frame)
+    frame[:] = b"B" * 50
+    server.write(frame)
+    assert bytes(stack.sent[50:100]) == b"B" * 50
