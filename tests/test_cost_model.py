@@ -64,8 +64,7 @@ def test_a_board_call_costs_the_device_estimate_not_its_emulation_times_the_fact
     assert per > ref, (per, ref)  # and the call itself is still charged
 
 
-GUARD = """
-import emutime
+NATIVE = """
 import micropython
 @micropython.viper
 def native(n: int) -> int:  # machine code: no look at the clock in its loop
@@ -75,6 +74,10 @@ def native(n: int) -> int:  # machine code: no look at the clock in its loop
         s += i ^ (s >> 3)
         i += 1
     return s
+"""
+
+GUARD = NATIVE + """
+import emutime
 def loop(n):
     a = emutime.thread_cpu_us()
     i = 0
@@ -160,21 +163,12 @@ def test_a_span_an_exception_left_does_not_hide_the_steps_work():
     assert int(f["emulated_us"]) >= 0.5 * FACTOR * int(f["host_us"]), f
 
 
-LONG = """
-import micropython
+LONG = NATIVE + """
 from boards import emu
 b = emu.Board()
 b.wdt_start(1000)
-@micropython.viper
-def walk(n: int) -> int:
-    s = 0
-    i = 0
-    while i < n:
-        s += i ^ (s >> 3)
-        i += 1
-    return s
 t0 = b.ticks_us()
-walk(3000000)
+native(3000000)
 print("emulated_us=%d stalls=%d" % (b.ticks_us() - t0, b._cpu.stalls()[0]))
 """
 

@@ -261,3 +261,30 @@ def fresh(name):
         except OSError:
             pass
     return root
+
+
+class FakeBle:
+    """A BLE stack's GATT server side: what gatts_notify was given (no heap per call)."""
+
+    def __init__(self):
+        self.sent = bytearray(2048)
+        self.n = 0
+
+    def config(self, **kw):
+        pass
+
+    def gatts_register_services(self, services):
+        return ((1, 2),)
+
+    def gap_advertise(self, interval, adv):
+        pass
+
+    def gatts_notify(self, conn, handle, data):
+        n = len(data)
+        self.sent[self.n:self.n + n] = data
+        self.n += n
+
+
+class FakeBt:
+    def UUID(self, s):
+        return s

@@ -438,32 +438,18 @@ def test_a_flooded_usb_port_costs_a_step_only_its_budget():
 
 
 def test_a_failed_notify_is_counted_never_raised():
+    from fakeboard import FakeBle, FakeBt
+
     from drivers.ble_link import BleLink
 
-    class Ble:
-        def __init__(self):
-            self.sent = 0
-
-        def config(self, **kw):
-            pass
-
-        def gatts_register_services(self, services):
-            return ((1, 2),)
-
-        def gap_advertise(self, interval, adv):
-            pass
-
+    class Ble(FakeBle):
         def gatts_notify(self, conn, handle, data):
-            if self.sent >= 2:
+            if self.n >= 40:
                 raise OSError(12)  # ENOMEM: out of mbufs
-            self.sent += 1
-
-    class BT:
-        def UUID(self, text):
-            return text
+            FakeBle.gatts_notify(self, conn, handle, data)
 
     ble = Ble()
-    server = BleLink(BT(), ble, "x", lambda code, text: None)
+    server = BleLink(FakeBt(), ble, "x", lambda code, text: None)
     server.conn = 1
     server.secure = True
     assert server.write(bytes(60)) == 0  # three chunks: the third fails

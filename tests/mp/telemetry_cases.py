@@ -4,7 +4,7 @@ features and of encoding the frame giving the same bytes, and one EMG frame's te
 from array import array
 
 import micropython
-from fakeboard import LCG
+from fakeboard import LCG, FakeBle, FakeBt
 from frames_cases import _encoders, _native
 
 from core import frames, link, telemetry
@@ -141,40 +141,13 @@ def test_telemetry_wrapping_the_usb_ring_allocates_nothing():
     assert ring.take(out, len(out)) == len(wire) and bytes(out) == bytes(wire)
 
 
-class _Stack:
-    """A BLE stack's GATT server side: what gatts_notify was given."""
-
-    def __init__(self):
-        self.sent = bytearray(2048)
-        self.n = 0
-
-    def config(self, **kw):
-        pass
-
-    def gatts_register_services(self, services):
-        return ((1, 2),)
-
-    def gap_advertise(self, interval, adv):
-        pass
-
-    def gatts_notify(self, conn, handle, data):
-        n = len(data)
-        self.sent[self.n:self.n + n] = data
-        self.n += n
-
-
-class _Bt:
-    def UUID(self, s):
-        return s
-
-
 def test_telemetry_to_a_bonded_ble_host_allocates_nothing():
     """The same frame to a bonded host over BLE, in ATT-sized notifies: a view per chunk
     was 16 B each, three a frame, at 50 Hz."""
     tel = telemetry.Telemetry(200.535, 21894.0)
     f = array("l", [812, 1040, 96, 70000, 5120, 0, -3, 2600])
-    stack = _Stack()
-    server = BleLink(_Bt(), stack, "orthosis", None)
+    stack = FakeBle()
+    server = BleLink(FakeBt(), stack, "orthosis", None)
     server.conn, server.secure = 0, True
     ring = TxRing(4096)
     ln = link.Link("usb", ring.put, None, None, True)
@@ -196,8 +169,8 @@ def test_telemetry_to_a_bonded_ble_host_allocates_nothing():
 def test_the_ble_host_link_sends_what_a_reused_bytearray_holds_now():
     """A view is kept for the next frame, a copy is not (REVIEW helper-24: the slices of a
     bytearray written twice at one length sent its old bytes the second time)."""
-    stack = _Stack()
-    server = BleLink(_Bt(), stack, "orthosis", None)
+    stack = FakeBle()
+    server = BleLink(FakeBt(), stack, "orthosis", None)
     server.conn, server.secure = 0, True
     frame = bytearray(b"A" * 50)
     server.write(frame)
