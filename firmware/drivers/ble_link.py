@@ -48,7 +48,6 @@ class BleLink:
         self.link = None  # core.link.Link, attached by the app
         self._chunks = []  # the last frame's ATT-sized views, and what they are of
         self._chunked = None
-        self._chunked_n = 0
         ble.gap_advertise(_ADV_INTERVAL_US, self._adv)
 
     def irq(self, event, data):
@@ -114,13 +113,13 @@ class BleLink:
             return 0
         n = len(data)
         chunks = self._chunks
-        if data is not self._chunked or n != self._chunked_n:
+        if data is not self._chunked:  # a memoryview's length never changes
             # a view per chunk allocates: kept for the next frame, which core.link writes
             # from the same view of its buffer (telemetry at 50 Hz); slices of bytes or a
             # bytearray are copies, so only a memoryview's are kept
             chunks = _views(data, n)
             if type(data) is memoryview:
-                self._chunks, self._chunked, self._chunked_n = chunks, data, n
+                self._chunks, self._chunked = chunks, data
         try:
             for c in chunks:
                 self._ble.gatts_notify(self.conn, self._tx_h, c)

@@ -37,16 +37,11 @@ class TxRing:
         if i + n <= size:
             buf[i:i + n] = data  # one memcpy, no slice of the source
         else:  # wraps (one message in size / n): byte by byte, as a view of data allocates
-            j = 0
-            while i < size:
+            for j in range(n):
                 buf[i] = data[j]
                 i += 1
-                j += 1
-            i = 0
-            while j < n:
-                buf[i] = data[j]
-                i += 1
-                j += 1
+                if i == size:
+                    i = 0
         self._w = (w + n) % (2 * size)
         return n
 
