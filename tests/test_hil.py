@@ -492,3 +492,29 @@ def test_rigs_at_once_take_a_cpu_each(make_flash):
     # a CPU another rig holds (a background test's) leaves one of them unpinned
     pinned = [m for m in seen if len(m) == 1]
     assert len(seen) == 2 and pinned and len(pinned) == len({min(m) for m in pinned}), seen
+
+
+def test_a_claimed_cpu_is_not_claimed_again():
+    """The claim itself (deterministic): a thread that has just left the CPU it claimed
+    and still holds the claim is given the other CPU, or none, never the same one."""
+    import os
+
+    from hil import rig as rig_mod
+
+    before = os.sched_getaffinity(0)
+    first = rig_mod._pin_to_a_free_cpu()
+    if first is None:
+        pytest.skip("one CPU, or every CPU claimed by another run")
+    cpu = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, first[0])  # the mask back, the claim still held
+    try:
+        second = rig_mod._pin_to_a_free_cpu()
+        if second is not None:
+            try:
+                assert os.sched_getaffinity(0) != cpu, (cpu, os.sched_getaffinity(0))
+            finally:
+                os.sched_setaffinity(0, second[0])
+                os.close(second[1])
+    finally:
+        os.close(first[1])
+    assert os.sched_getaffinity(0) == before
