@@ -29,9 +29,9 @@ that emulation made a control step ~1 ms longer than the device's (ticks_us alon
 a call; tests/test_cost_model.py). The firmware's IRQ handlers run inside these spans and
 are charged: a span closes around them. Nor the host's holds of the interpreter's thread
 (50 us to 30 ms, counted as running): the interpreter looks at its clock every 256 VM
-branches and every 256 heap words the collector visits, and a gap over 64 us between two
+branches and every 256 heap words the collector visits, and a gap over 32 us between two
 looks is charged what the firmware's part of such a gap usually is (emutime.c). The price:
-one C call or native routine of the firmware's longer than 64 us here (4 ms on the board)
+one C call or native routine of the firmware's longer than 32 us here (2 ms on the board)
 is charged as little (review: sorted() of 20000 items, 465 ms, was charged 67 us; a viper
 forest walk of 1023 trees of depth 20, 107 us, 15 us). The firmware's per-frame native
 code takes 0.5 to 3 us, and a path past the guard in every step or frame would fail the

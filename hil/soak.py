@@ -10,8 +10,11 @@ at the emulator's fastest rate, with every control step charged its cost on the 
 device writes a HEALTH record every 10 min (heap after collection, worst step,
 overruns, lost log lines). The soak fails (exit 1) on heap growth, any fault, a lost
 log record or a log whose flash copy differs from what was logged, more than 0.1 % of
-periods whose work outlasted the period (collections aside), a collection longer than
-three periods, or a watchdog reset.
+periods whose work outlasted the period (a collection's own time aside), more than 0.1 %
+of collections longer than three periods, or a watchdog reset. The two are judged apart,
+and each by a share, not its worst: the host's rare holds (hil/cost.py) land on a
+collection as on any step, while a firmware that outlasts its period, or collects too
+long, does so again and again. The worst of each is printed.
 """
 
 from __future__ import annotations
@@ -20,7 +23,6 @@ import argparse
 import os
 import re
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -35,15 +37,17 @@ from host.flash import build_image, install_emulated
 
 HEAP_GROWTH_MAX = 1024  # bytes of live heap the last HEALTH may hold over the first
 GC_PERIODS_MAX = 3  # a collection may delay the next step by this many control periods
-SLOW_SHARE_MAX = 0.001  # periods (collections aside) whose work may outlast the period
+# (the firmware counts those that take longer: core/app.py GC_LONG_PERIODS) ...
+GC_LONG_SHARE_MAX = 0.001  # ... in all but this share of its collections
+SLOW_SHARE_MAX = 0.001  # periods whose work (collection aside) may outlast the period
 BOOT_FAULTS = ("LOADCELL_SILENT", "EMG_TIMEOUT")  # until tared and streaming
 WARNINGS_FAIL = ("MODEL", "PACKAGE", "MYO", "BLE", "RING_OVERFLOW", "CONFIG")
 FRAME_HZ = 50
 FRAMES_MIN_SHARE = 0.99  # of the 50 Hz frames from the first stream on
-STALLS_PER_STEP_MAX = 0.05  # stall-guard gaps allowed per control step: the host's holds
-# come about one in 70 steps here; a firmware path past the guard would recur in every step,
+STALLS_PER_STEP_MAX = 0.1  # stall-guard gaps allowed per control step: the host's holds
+# come about one in 30 steps here; a firmware path past the guard would recur in every step,
 # frame or load-cell conversion (0.5 a step or more)
-BUSY_LOAD = 1.6  # a 1-minute load average above this: other work shared the machine
+BUSY_CPUS = 0.25  # other work beside the soak, in CPUs kept busy: the machine was shared
 
 
 PACKAGES = ("shipped", "paper")
@@ -130,13 +134,16 @@ def judge(res: RunResult, hours: float | None = None) -> tuple[list[str], dict]:
     # each as logged, the older ones rotated out whole files at a time
     if not on_flash or on_flash != logged[len(logged) - len(on_flash):]:
         fails.append("the flash log differs from the console")
-    period = 10_000
-    if final.get("worst_gc_us", 0) > GC_PERIODS_MAX * period:
-        fails.append(f"a collection took {final['worst_gc_us']} us")
+    # a host hold lands on a collection as on any period (hil/cost.py), and one collection
+    # in thousands is the host's; a firmware's long collection (a grown or churning heap)
+    # would recur in every one
+    gcs, long_gcs = max(final.get("gcs", 1), 1), final.get("long_gcs", 0)
+    if long_gcs > GC_LONG_SHARE_MAX * gcs:
+        fails.append(f"{long_gcs} of {gcs} collections took longer than {GC_PERIODS_MAX} "
+                     f"periods (the worst {final.get('worst_gc_us')} us)")
     steps = max(final.get("steps", 1), 1)
     if final.get("slow", 0) > SLOW_SHARE_MAX * steps:
-        fails.append(f"{final['slow']} of {steps} periods (collections aside) outlasted "
-                     "by their work")
+        fails.append(f"{final['slow']} of {steps} periods outlasted by their work")
     if res.resets:
         fails.append(f"{len(res.resets)} watchdog resets")
     if hours is not None and res.sim_s < hours * 3600.0 - 1.0:
@@ -174,31 +181,31 @@ def _stalls(lines: list[str]) -> tuple[int, int]:
     return n, ms
 
 
-class _LoadWatch:
-    """The host's 1-minute load average every few seconds, beside the run."""
+class _OtherWork:
+    """CPU time the machine spent on work other than the soak's, while it ran: all CPUs'
+    busy time (/proc/stat) less the soak's own and its firmware's. A load average cannot
+    tell: the rig and the firmware share one CPU (hil/rig.py) and keep it at about 1.5 on
+    their own."""
 
-    def __init__(self, every_s: float = 5.0):
-        self.samples: list[float] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._watch, args=(every_s,), daemon=True)
-        self._thread.start()
+    def __init__(self) -> None:
+        self._busy0, self._own0, self._t0 = _busy_s(), _own_s(), time.monotonic()
 
-    def _watch(self, every_s: float) -> None:
-        while not self._stop.wait(every_s):
-            self.samples.append(os.getloadavg()[0])
+    def stop(self) -> float:
+        """Other work, in CPUs kept busy on average (once the firmware has been waited)."""
+        other = (_busy_s() - self._busy0) - (_own_s() - self._own0)
+        return max(other, 0.0) / max(time.monotonic() - self._t0, 1e-9)
 
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join()
-        self.samples.append(os.getloadavg()[0])
 
-    @property
-    def mean(self) -> float:
-        return sum(self.samples) / len(self.samples)
+def _busy_s() -> float:
+    with open("/proc/stat") as f:
+        v = [int(x) for x in f.readline().split()[1:]]
+    idle = v[3] + v[4]  # idle, iowait
+    return (sum(v[:8]) - idle) / os.sysconf("SC_CLK_TCK")  # up to steal, not guests
 
-    @property
-    def max(self) -> float:
-        return max(self.samples)
+
+def _own_s() -> float:
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
 
 
 def _gaps(lines: list[str]) -> list[int]:
@@ -235,11 +242,11 @@ def main(argv: list[str] | None = None) -> int:
                          "paper's envelope features, 10 trees of depth 8")
     args = ap.parse_args(argv)
     t0 = time.monotonic()
-    load = _LoadWatch()
+    other = _OtherWork()
     try:
         res = run(args.hours, args.cost, args.out, package=args.package)
     finally:
-        load.stop()
+        busy = other.stop()
     fails, fig = judge(res, args.hours)
     (args.out / "console.log").write_text("\n".join(res.console) + "\n")  # the whole log
     h = fig["health"]
@@ -250,14 +257,14 @@ def main(argv: list[str] | None = None) -> int:
               f"{h[-1]['heap_live']} B, max {max(x['heap_live'] for x in h)} B; "
               f"before-collection peak {fig['stop'].get('heap_hw')} B")
     st = fig["stop"]
-    print(f"worst period's work (firmware clock): {st.get('worst_us')} us; with a collection "
-          f"{st.get('worst_gc_us')} us; periods outlasted {st.get('slow')}, starts missed "
-          f"{st.get('overruns')}; frames {st.get('frames')}; log lines lost "
-          f"{st.get('log_lost')}")
+    print(f"worst period's work (firmware clock, its collection aside): {st.get('worst_us')} "
+          f"us; worst collection {st.get('worst_gc_us')} us; periods outlasted "
+          f"{st.get('slow')}, starts missed {st.get('overruns')}; frames {st.get('frames')}; "
+          f"log lines lost {st.get('log_lost')}")
     pct = ", ".join(f"p{q} {v}" for q, v in fig["work_ms"].items())
     print(f"work per period (ms, on the ESP32-S3 by the cost model): {pct}, "
           f"max {fig['rig_worst_step_us'] / 1000:.1f}")
-    print(f"host stalls the cost model left out (emutime's guard, gaps over 64 us between "
+    print(f"host stalls the cost model left out (emutime's guard, gaps over 32 us between "
           f"looks at the clock): {fig['stalls'][0]}, {fig['stalls'][1]} ms of host CPU")
     if fig["gaps"]:
         edges = [f"<{4 << i}" for i in range(len(fig["gaps"]) - 1)] + ["more"]
@@ -267,9 +274,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {x['t_s'] / 3600:5.2f} h  heap_live {x['heap_live']:6d} B  worst "
               f"{x['worst_us']:6d} us  gc {x['worst_gc_us']:6d} us  slow {x['slow']}  "
               f"missed {x['overruns']}")
-    print(f"host load average during the soak (the soak itself ~1): mean {load.mean:.2f}, "
-          f"max {load.max:.2f}")
-    if load.max > BUSY_LOAD:
+    print(f"other work on the machine during the soak: {busy:.2f} CPUs on average")
+    if busy > BUSY_CPUS:
         print("  the machine was busy: the cost model charges what the host's interrupts and "
               "contention add to the interpreter's CPU time, so the timing figures above "
               "overstate the device's; run make soak on an idle machine")

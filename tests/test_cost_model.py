@@ -91,7 +91,7 @@ def run():
     b = emutime.thread_cpu_us()
     return b - a, c
 plain = run()
-emutime.guard(64)
+emutime.guard(32)
 loop(100000)  # the guard learns the ordinary gaps
 guarded = run()
 gaps = emutime.gaps()
@@ -102,7 +102,7 @@ print("plain=%d,%d guarded=%d,%d stalls=%d short=%d" % (
 
 def test_the_stall_guard_leaves_out_a_gap_without_a_look_never_bytecode():
     """The host holds the interpreter's thread for 50 us to tens of ms while it counts as
-    running (emutime.c); once armed, the guard charges a gap of over 64 us between two
+    running (emutime.c); once armed, the guard charges a gap of over 32 us between two
     looks at the clock what an ordinary gap costs. Shown with a long native call standing
     for the stall: charged in full before, a few us once armed; a loop of bytecode as long is
     charged either way, its gaps all short."""
@@ -113,7 +113,7 @@ def test_the_stall_guard_leaves_out_a_gap_without_a_look_never_bytecode():
          (w.split("=") for w in proc.stdout.split())}
     (c_plain, loop_plain), (c_guard, loop_guard) = f["plain"], f["guarded"]
     assert c_plain > 3000, f  # the native call is long enough to test with
-    assert 0 < c_guard < 64, f  # left out but for an ordinary gap's worth: never free
+    assert 0 < c_guard < 32, f  # left out but for an ordinary gap's worth: never free
     assert f["stalls"][0] >= 1, f
     assert loop_plain > 3000 and loop_guard > loop_plain / 2, f  # bytecode: charged
     assert f["short"][0] >= 990, f  # per mille of the gaps under 32 us

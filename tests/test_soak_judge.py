@@ -98,10 +98,24 @@ def test_no_emg_frames_or_a_short_run_fails(tmp_path: Path) -> None:
     assert any("tared" in f for f in _judge(tmp_path, _soak_log(_BOOT[:1])))
 
 
-def test_stalls_left_out_beyond_one_in_20_steps_fail(tmp_path: Path) -> None:
-    """24 x 60000 steps: a firmware path past the guard in every 16th step fails, the
-    host's holds (one in 70 steps here) do not."""
-    fails = _judge(tmp_path, _soak_log(_BOOT), ("EMU host stalls left out: 90000, 2400 ms",))
+def test_stalls_left_out_beyond_one_in_10_steps_fail(tmp_path: Path) -> None:
+    """24 x 60000 steps: a firmware path past the guard in every 8th step fails, the
+    host's holds (one in 30 steps here) do not."""
+    fails = _judge(tmp_path, _soak_log(_BOOT), ("EMU host stalls left out: 180000, 4800 ms",))
     assert any("stalls" in f for f in fails)
-    fails = _judge(tmp_path, _soak_log(_BOOT), ("EMU host stalls left out: 20000, 900 ms",))
+    fails = _judge(tmp_path, _soak_log(_BOOT), ("EMU host stalls left out: 48000, 2700 ms",))
     assert not any("stalls" in f for f in fails), fails
+
+
+def test_collections_longer_than_three_periods_fail_beyond_one_in_a_thousand(
+        tmp_path: Path) -> None:
+    """One collection in thousands is the host's hold landing on it (hil/cost.py); a
+    firmware whose collections run long does so in every one."""
+    def log(long_gcs: int) -> list[str]:
+        lines = _soak_log(_BOOT)
+        lines[-1] = lines[-1].replace("worst_gc_us=900", "worst_gc_us=50000") + \
+            f" gcs=14400 long_gcs={long_gcs}"
+        return lines
+
+    assert _judge(tmp_path, log(2)) == []
+    assert any("collections" in f for f in _judge(tmp_path, log(20)))

@@ -42,8 +42,10 @@ _RX_MAX = const(512)
 _PENDING_MAX = const(24)
 _EV_SLOT = const(40)  # an event's bytes kept in place: a notification is 20, a scan 40
 _PIN_DEVICE_US = const(2)  # one machine.Pin access on the ESP32-S3 (an estimate)
-_STALL_US = const(64)  # CPU us without a look at the clock: the host's, not the firmware's
-# (emutime: the firmware's gaps are a few us, 99.9 % under 32)
+_STALL_US = const(32)  # CPU us without a look at the clock: the host's, not the firmware's
+# (emutime: the firmware's gaps end at 16 us, 99.9 % under 16; 1000 collections and heap
+# walks here made 25 of 32 to 64 us, the host's rate; at 64 the 32 to 64 us holds, in
+# bursts, made a control step 10x its work several times an hour)
 _CALL_DEVICE_US = const(2)  # a board call's C side there: ticks, PWM, PCNT (an estimate)
 _FLASH_WRITE_US = const(1500)  # a small LittleFS append on the ESP32-S3's flash ...
 _FLASH_SECTOR = const(4096)  # ... and when it starts a new sector, its erase

@@ -51,6 +51,8 @@ MODES = {"emg": MODE_EMG, "button": MODE_BUTTON, "host": MODE_HOST, "monitor": M
 LED_FOR_MODE = (status.EMG, status.BUTTON, status.HOST, status.MONITOR, status.MAINTENANCE)
 
 GC_EVERY = const(100)  # control periods between collections: short, bounded pauses
+HEAP_STATS_EVERY = const(10)  # collections between readings of the heap's figures
+GC_LONG_PERIODS = const(3)  # a collection longer than this many periods is counted
 HEALTH_EVERY = const(60000)  # periods between HEALTH records (10 min at 100 Hz)
 RX_BUDGET = const(256)  # host-link bytes taken per period (the rest waits in the port)
 LOG_LINES_PER_STEP = const(2)  # flash appends per period after the motor was commanded
@@ -149,13 +151,19 @@ class App:
         self._tare = []
         self.offset = 0
         self.counts_per_n = cfg["loadcell_counts_per_n"]
-        self.heap_peak = 0  # live data after a collection
-        self.heap_hw = 0  # allocated (live and garbage) just before a collection
-        self.heap_live = 0  # live data after the latest collection
+        self.heap_peak = 0  # live data after a collection (of those that read it)
+        self.heap_hw = 0  # allocated (live and garbage) just before one (the same)
+        self.heap_live = 0  # live data after the latest collection that read it
+        self._collections = 0
+        self._heap_read = -1  # the collections done when the heap was last read
+        self._gc_step = 0  # the step of the latest collection
         self.steps = 0
         self.overruns = 0
-        self.worst_us = 0  # longest period's work (step, log, ...), on the board's own clock
-        self.worst_gc_us = 0  # ... of a period that also collected garbage
+        # a period's work (step, log, ...) on the board's own clock, its collection aside:
+        # the two have their own bounds, and one must not hide in the other's
+        self.worst_us = 0
+        self.worst_gc_us = 0  # longest collection (housekeeping())
+        self.long_gcs = 0  # collections longer than GC_LONG_PERIODS periods
         self._gc_late = -1  # periods a due collection has waited (-1: none due)
         self.slow_steps = 0  # periods whose work outlasted the period (collections aside)
         self.started = False
@@ -672,10 +680,11 @@ class App:
         """A periodic record: a worn device's memory, timing and link, over days."""
         self.log.event("I", "HEALTH", "steps=%d frames=%d heap_live=%d heap_peak=%d "
                        "heap_hw=%d worst_us=%d worst_gc_us=%d slow=%d overruns=%d bad=%d "
-                       "log_lost=%d" % (
+                       "log_lost=%d gcs=%d long_gcs=%d" % (
                            self.steps, self.frames, self.heap_live, self.heap_peak,
                            self.heap_hw, self.worst_us, self.worst_gc_us, self.slow_steps,
-                           self.overruns, self.bad_payloads, self.log.lost))
+                           self.overruns, self.bad_payloads, self.log.lost, self._collections,
+                           self.long_gcs))
 
     def _flush_logs(self):
         """Flash appends stall the CPU on the ESP32-S3 (milliseconds, a sector erase up to
@@ -697,14 +706,46 @@ class App:
             self.duty = 0
 
     def housekeeping(self):
-        before = gc.mem_alloc() if hasattr(gc, "mem_alloc") else 0
-        if before > self.heap_hw:
-            self.heap_hw = before
+        """Collects garbage. Returns the time it took (us, the board's clock)."""
+        t0 = self.board.ticks_us()
         gc.collect()
+        self._collections += 1
+        self._gc_step = self.steps
+        took = ticks.diff(self.board.ticks_us(), t0)
+        if took > self.worst_gc_us:
+            self.worst_gc_us = took
+        if took > GC_LONG_PERIODS * self.period:
+            self.long_gcs += 1
+        return took
+
+    def _read_heap(self, before):
+        """The heap's allocated bytes just before a collection (heap_hw) or just after
+        (heap_live, heap_peak)."""
         used = gc.mem_alloc() if hasattr(gc, "mem_alloc") else 0  # CPython: no such figure
-        self.heap_live = used
-        if used > self.heap_peak:
-            self.heap_peak = used
+        if before:
+            if used > self.heap_hw:
+                self.heap_hw = used
+        else:
+            self.heap_live = used
+            if used > self.heap_peak:
+                self.heap_peak = used
+
+    def _heap_figures(self):
+        """gc.mem_alloc walks the whole allocation table, more than a sweep does: read
+        beside every collection, the two made its period 7 ms longer on the ESP32-S3 by the
+        cost model. So they are read around one collection in HEAP_STATS_EVERY, each in a
+        period of its own: the one before (heap_hw), and the second after (heap_live: the
+        first handles the radio events that queued during the collection)."""
+        n = self._collections
+        if self._heap_read == n:
+            return
+        if n % HEAP_STATS_EVERY == 0 and self.steps - self._gc_step >= 2:
+            self._heap_read = n
+            self._read_heap(False)
+        elif n % HEAP_STATS_EVERY == HEAP_STATS_EVERY - 1 and \
+                self.steps % GC_EVERY == GC_EVERY - 1:
+            self._heap_read = n
+            self._read_heap(True)
 
     def run(self, until=None):
         """The scheduler: control steps at a fixed rate on the board's clock."""
@@ -715,7 +756,10 @@ class App:
             if self.mode != MODE_MAINTENANCE:  # inert there, and mpremote may take over
                 board.wdt_start(self.cfg["watchdog_ms"])
         self.log.flush(flash=not self.duty)
+        self._read_heap(True)
         self.housekeeping()
+        self._read_heap(False)
+        self._heap_read = self._collections
         nxt = board.ticks_us()
         try:
             while (until is None or self.steps < until) and not self.repl_requested:
@@ -737,21 +781,20 @@ class App:
                         self._gc_late = 0  # due; late while it waits
                     # a collection never shares a period with a flash write (an erase alone
                     # is 45 ms), unless it has waited GC_EVERY periods for one without
-                    collect = self._gc_late >= 0 and (not wrote or self._gc_late >= GC_EVERY)
-                    if collect:
+                    collected = 0
+                    if self._gc_late >= 0 and (not wrote or self._gc_late >= GC_EVERY):
                         self._gc_late = -1
-                        self.housekeeping()
+                        collected = self.housekeeping()
                     elif self._gc_late >= 0:
                         self._gc_late += 1
+                    else:
+                        self._heap_figures()
                     if self.steps % HEALTH_EVERY == 0:
                         self._health()
-                    took = ticks.diff(board.ticks_us(), now)  # all of this period's work
-                    if collect:
-                        if took > self.worst_gc_us:
-                            self.worst_gc_us = took
-                    elif took > self.worst_us:
+                    took = ticks.diff(board.ticks_us(), now) - collected
+                    if took > self.worst_us:
                         self.worst_us = took
-                    if took > self.period and not collect:
+                    if took > self.period:
                         self.slow_steps += 1
                         self.log.event("W", "OVERRUN", "step %d took %d us" % (self.steps, took),
                                        quiet=True)
@@ -764,10 +807,12 @@ class App:
             raise
         finally:
             self.log.event("I", "STOP", "steps=%d frames=%d heap_peak=%d heap_hw=%d bad=%d "
-                           "overruns=%d slow=%d worst_us=%d worst_gc_us=%d log_lost=%d" % (
+                           "overruns=%d slow=%d worst_us=%d worst_gc_us=%d log_lost=%d gcs=%d "
+                           "long_gcs=%d" % (
                                self.steps, self.frames, self.heap_peak, self.heap_hw,
                                self.bad_payloads, self.overruns, self.slow_steps,
-                               self.worst_us, self.worst_gc_us, self.log.lost))
+                               self.worst_us, self.worst_gc_us, self.log.lost,
+                               self._collections, self.long_gcs))
             flash = not self.duty  # run(until=...) may end with the motor driven
             self.log.flush(flash=flash)
             self.seclog.flush(flash=flash)

@@ -118,7 +118,7 @@ def _watch_collections_and_appends(app, b):
 
     def watched_housekeeping():
         marks["gc"].append(app.steps)
-        housekeeping()
+        return housekeeping()
 
     b.append = watched_append
     app.housekeeping = watched_housekeeping

@@ -158,21 +158,94 @@ def test_a_loop_asked_for_no_steps_runs_none():
     assert b.logged(" STOP steps=0")
 
 
-def test_a_slow_garbage_collecting_step_is_its_own_worst_case():
+def test_a_slow_collection_is_the_collections_worst_not_a_slow_step():
+    import core.app as app_module
+
     b = FakeBoard(fresh("slowgc"))
+    app = App(b, cfg(mode="button"))
+    app.run(until=99)
+    real = app_module.gc
+
+    class SlowGc:  # step 100 collects garbage, and the collection takes 25 ms
+        took = 25000
+
+        def collect(self):
+            b.t += self.took
+            real.collect()
+
+        def mem_alloc(self):
+            return real.mem_alloc() if hasattr(real, "mem_alloc") else 0  # CPython: none
+
+    app_module.gc = SlowGc()
+    try:
+        app.run(until=101)
+        assert app.worst_gc_us >= 25000 and app.worst_us < 25000
+        assert app.slow_steps == 0  # a collection's pause is not a slow step
+        assert app.long_gcs == 0  # not over three periods
+        SlowGc.took = 35000  # counted: the one run() starts with, and step 200's
+        app.run(until=201)
+    finally:
+        app_module.gc = real
+    assert app.long_gcs == 2 and app.worst_gc_us >= 35000
+    assert app.slow_steps == 0, app.slow_steps
+
+
+def test_the_heap_figures_are_read_beside_one_collection_in_ten_never_with_one():
+    """gc.mem_alloc walks the whole allocation table: twice beside every collection, it
+    made each collection's period 7 ms longer on the ESP32-S3 by the cost model."""
+    import core.app as app_module
+    from core.app import GC_EVERY, HEAP_STATS_EVERY
+
+    b = FakeBoard(fresh("heapstats"))
+    b.record = False
+    app = App(b, cfg(mode="button"))
+    app.run(until=1)
+    app.heap_hw = app.heap_peak = 0  # the real collector's figures, before the counting one
+    real = app_module.gc
+    marks = []
+
+    class CountingGc:
+        def collect(self):
+            marks.append((app.steps, "gc"))
+            real.collect()
+
+        def mem_alloc(self):
+            marks.append((app.steps, "read"))
+            return 40000 + len(marks)
+
+    app_module.gc = CountingGc()
+    try:
+        app.run(until=2 * HEAP_STATS_EVERY * GC_EVERY + 5)
+    finally:
+        app_module.gc = real
+    assert marks[:3] == [(1, "read"), (1, "gc"), (1, "read")], marks  # run(): before the loop
+    gcs = [n for n, k in marks[3:] if k == "gc"]
+    reads = [n for n, k in marks[3:] if k == "read"]
+    assert len(gcs) == 2 * HEAP_STATS_EVERY and not set(gcs) & set(reads), marks
+    # the period before a collection and the second after, once in HEAP_STATS_EVERY
+    a, b = reads[0] + 1, reads[2] + 1
+    assert reads == [a - 1, a + 2, b - 1, b + 2] and a in gcs, marks
+    assert b - a == HEAP_STATS_EVERY * GC_EVERY, marks
+    last = max(i for i, m in enumerate(marks) if m[1] == "read") + 1  # what it returned
+    assert app.heap_live == app.heap_peak == 40000 + last
+    assert app.heap_hw == 40000 + last - 2  # the read before that collection
+
+
+def test_a_slow_step_that_also_collects_is_a_slow_step():
+    b = FakeBoard(fresh("slowstepgc"))
     app = App(b, cfg(mode="button"))
     app.run(until=99)
     real = b.motor
 
-    def slow_motor(duty):  # step 100 collects garbage, and takes 25 ms
+    def slow_motor(duty):  # step 100 collects garbage, and its own work takes 25 ms
         b.t += 25000
         b.motor = real
         real(duty)
 
     b.motor = slow_motor
     app.run(until=101)
-    assert app.worst_gc_us >= 25000 and app.worst_us < 25000
-    assert app.slow_steps == 0  # a collection's pause is not a slow step
+    assert app.worst_us >= 25000 and app.worst_gc_us < 25000
+    assert app.slow_steps == 1  # the collection cannot hide the step's own lateness
 
 
 def test_a_sleep_that_wakes_early_runs_no_step_before_the_period():

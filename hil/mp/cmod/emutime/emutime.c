@@ -13,7 +13,7 @@
 // (0.3 % of the soak's periods ran late on them) and a long one a watchdog reset. The
 // firmware's own work never goes long without a look at the clock: the VM looks every
 // EMUTIME_EVERY branches and the collector every EMUTIME_EVERY heap words or blocks
-// (emutime_hook.h), so the gaps between looks are a few microseconds (99.9 % under 32 us
+// (emutime_hook.h), so the gaps between looks are a few microseconds (99.9 % under 16 us
 // in the soak), and a gap longer than the guard's threshold is the host's. Such a gap is
 // charged what the firmware's part of it was likely to be, not its length: the
 // length-biased mean of the recent ordinary gaps, sum(g^2) / sum(g) (a hold falls into a
