@@ -11,10 +11,11 @@ device writes a HEALTH record every 10 min (heap after collection, worst step,
 overruns, lost log lines). The soak fails (exit 1) on heap growth, any fault, a lost
 log record or a log whose flash copy differs from what was logged, more than 0.1 % of
 periods whose work outlasted the period (a collection's own time aside), more than 0.1 %
-of collections longer than three periods, or a watchdog reset. The two are judged apart,
-and each by a share, not its worst: the host's rare holds (hil/cost.py) land on a
-collection as on any step, while a firmware that outlasts its period, or collects too
-long, does so again and again. The worst of each is printed.
+of collecting periods longer than three periods (work and collection), either part over
+200 ms, too many host stalls left out of the clock, or a watchdog reset. Shares, not only
+the worst: the host's rare holds (hil/cost.py) land on a collection as on any step, while
+a firmware that outlasts its period, or collects too long, does so again and again; the
+200 ms cap is for the rare long path that is no host's.
 """
 
 from __future__ import annotations
@@ -36,17 +37,24 @@ from host.datasets import OPEN
 from host.flash import build_image, install_emulated
 
 HEAP_GROWTH_MAX = 1024  # bytes of live heap the last HEALTH may hold over the first
-GC_PERIODS_MAX = 3  # a collection may delay the next step by this many control periods
-# (the firmware counts those that take longer: core/app.py GC_LONG_PERIODS) ...
+GC_PERIODS_MAX = 3  # a collecting period may last this many control periods (the firmware
+# counts those that take longer in all, work and collection: core/app.py GC_LONG_PERIODS) ...
 GC_LONG_SHARE_MAX = 0.001  # ... in all but this share of its collections
 SLOW_SHARE_MAX = 0.001  # periods whose work (collection aside) may outlast the period
+WORST_MAX_US = 200_000  # and none, work or collection, longer than this (20 periods): the
+# host's holds made at most 65 ms of either in 4 h on an idle machine here, 110 ms in 24 h
+# beside other work; a firmware's rare long path (one collection in a thousand of 382 ms:
+# REVIEW helper-25) is no host hold
 BOOT_FAULTS = ("LOADCELL_SILENT", "EMG_TIMEOUT")  # until tared and streaming
 WARNINGS_FAIL = ("MODEL", "PACKAGE", "MYO", "BLE", "RING_OVERFLOW", "CONFIG")
 FRAME_HZ = 50
 FRAMES_MIN_SHARE = 0.99  # of the 50 Hz frames from the first stream on
 STALLS_PER_STEP_MAX = 0.1  # stall-guard gaps allowed per control step: the host's holds
 # come about one in 30 steps here; a firmware path past the guard would recur in every step,
-# frame or load-cell conversion (0.5 a step or more)
+# frame or load-cell conversion (0.5 a step or more) ...
+LEFT_OUT_US_PER_STEP_MAX = 4.0  # ... and host CPU they left out, per step: the host's is
+# 2.0 to 2.3 us here; a 37 us native call every 20th step (2 ms on the device) made 4.7
+# (REVIEW helper-25), one of 305 us 16.6
 BUSY_CPUS = 0.25  # other work beside the soak, in CPUs kept busy: the machine was shared
 
 
@@ -137,13 +145,18 @@ def judge(res: RunResult, hours: float | None = None) -> tuple[list[str], dict]:
     # a host hold lands on a collection as on any period (hil/cost.py), and one collection
     # in thousands is the host's; a firmware's long collection (a grown or churning heap)
     # would recur in every one
+    if "gcs" not in final or "long_gcs" not in final:
+        fails.append("the firmware did not count its collections (gcs=, long_gcs=)")
     gcs, long_gcs = max(final.get("gcs", 1), 1), final.get("long_gcs", 0)
     if long_gcs > GC_LONG_SHARE_MAX * gcs:
-        fails.append(f"{long_gcs} of {gcs} collections took longer than {GC_PERIODS_MAX} "
-                     f"periods (the worst {final.get('worst_gc_us')} us)")
+        fails.append(f"{long_gcs} of {gcs} collecting periods took longer than "
+                     f"{GC_PERIODS_MAX} periods")
     steps = max(final.get("steps", 1), 1)
     if final.get("slow", 0) > SLOW_SHARE_MAX * steps:
         fails.append(f"{final['slow']} of {steps} periods outlasted by their work")
+    for key, what in (("worst_us", "a period's work"), ("worst_gc_us", "a collection")):
+        if final.get(key, 0) > WORST_MAX_US:
+            fails.append(f"{what} took {final[key]} us (at most {WORST_MAX_US})")
     if res.resets:
         fails.append(f"{len(res.resets)} watchdog resets")
     if hours is not None and res.sim_s < hours * 3600.0 - 1.0:
@@ -160,6 +173,10 @@ def judge(res: RunResult, hours: float | None = None) -> tuple[list[str], dict]:
         fails.append(f"{stalls[0]} host stalls left out of the clock ({stalls[1]} ms) in "
                      f"{steps} steps: more than {STALLS_PER_STEP_MAX} a step, a firmware "
                      "path, not the host")
+    elif stalls[1] * 1000 > LEFT_OUT_US_PER_STEP_MAX * steps:
+        fails.append(f"the stall guard left out {stalls[1]} ms of host CPU in {steps} steps: "
+                     f"more than {LEFT_OUT_US_PER_STEP_MAX} us a step, a firmware path, "
+                     "not the host")
     figures = {
         "device_h": round(res.sim_s / 3600, 2), "wall_s": round(res.wall_s, 1),
         "speed_x": round(res.speed, 1), "health": health, "stop": final,

@@ -63,7 +63,8 @@ def _soak_log(head: list[str], frames_per_step: float = 0.5, n: int = 24) -> lis
     steps = 60000 * n
     lines.append(f"1:{600000.0 * n + 1:.3f} I STOP steps={steps} "
                  f"frames={int(steps * frames_per_step)} heap_peak=50000 heap_hw=60000 "
-                 "bad=0 overruns=0 slow=0 worst_us=900 worst_gc_us=900 log_lost=0")
+                 "bad=0 overruns=0 slow=0 worst_us=900 worst_gc_us=900 log_lost=0 gcs=14400 "
+                 "long_gcs=0")
     return lines
 
 
@@ -109,13 +110,32 @@ def test_stalls_left_out_beyond_one_in_10_steps_fail(tmp_path: Path) -> None:
 
 def test_collections_longer_than_three_periods_fail_beyond_one_in_a_thousand(
         tmp_path: Path) -> None:
-    """One collection in thousands is the host's hold landing on it (hil/cost.py); a
-    firmware whose collections run long does so in every one."""
-    def log(long_gcs: int) -> list[str]:
+    """One collecting period in thousands is the host's hold landing on it (hil/cost.py);
+    a firmware whose collections run long does so in every one; and none may pass 200 ms,
+    nor may a firmware that does not count them (REVIEW helper-25 F1)."""
+    def log(long_gcs: int, worst_gc_us: int = 50000, counted: bool = True) -> list[str]:
         lines = _soak_log(_BOOT)
-        lines[-1] = lines[-1].replace("worst_gc_us=900", "worst_gc_us=50000") + \
-            f" gcs=14400 long_gcs={long_gcs}"
+        lines[-1] = lines[-1].replace("worst_gc_us=900", f"worst_gc_us={worst_gc_us}")
+        lines[-1] = lines[-1].replace("long_gcs=0", f"long_gcs={long_gcs}") if counted \
+            else lines[-1].replace(" gcs=14400 long_gcs=0", "")
         return lines
 
     assert _judge(tmp_path, log(2)) == []
-    assert any("collections" in f for f in _judge(tmp_path, log(20)))
+    assert any("collecting periods" in f for f in _judge(tmp_path, log(20)))
+    assert any("a collection took" in f for f in _judge(tmp_path, log(1, 382000)))
+    assert any("did not count" in f for f in _judge(tmp_path, log(0, counted=False)))
+
+
+def test_a_rare_long_step_fails_however_rare(tmp_path: Path) -> None:
+    lines = _soak_log(_BOOT)
+    lines[-1] = lines[-1].replace("worst_us=900", "worst_us=253000")
+    assert any("a period's work took" in f for f in _judge(tmp_path, lines))
+
+
+def test_host_cpu_left_out_beyond_4_us_a_step_fails(tmp_path: Path) -> None:
+    """REVIEW helper-25 F2: a 37 us native call every 20th step made 0.097 stalls a step,
+    under the count's limit, and 4.7 us left out a step against the host's 2 to 2.3."""
+    fails = _judge(tmp_path, _soak_log(_BOOT), ("EMU host stalls left out: 70000, 6800 ms",))
+    assert any("left out" in f for f in fails)
+    fails = _judge(tmp_path, _soak_log(_BOOT), ("EMU host stalls left out: 50000, 3300 ms",))
+    assert not any("left out" in f for f in fails), fails

@@ -51,8 +51,9 @@ MODES = {"emg": MODE_EMG, "button": MODE_BUTTON, "host": MODE_HOST, "monitor": M
 LED_FOR_MODE = (status.EMG, status.BUTTON, status.HOST, status.MONITOR, status.MAINTENANCE)
 
 GC_EVERY = const(100)  # control periods between collections: short, bounded pauses
-HEAP_STATS_EVERY = const(10)  # collections between readings of the heap's figures
-GC_LONG_PERIODS = const(3)  # a collection longer than this many periods is counted
+HEAP_STATS_MIN = const(5)  # collections between readings of the heap's figures: this many
+HEAP_STATS_SPREAD = const(10)  # ... and up to this many more, pseudo-random (mean 9.5)
+GC_LONG_PERIODS = const(3)  # a collecting period longer than this many periods is counted
 HEALTH_EVERY = const(60000)  # periods between HEALTH records (10 min at 100 Hz)
 RX_BUDGET = const(256)  # host-link bytes taken per period (the rest waits in the port)
 LOG_LINES_PER_STEP = const(2)  # flash appends per period after the motor was commanded
@@ -156,6 +157,8 @@ class App:
         self.heap_live = 0  # live data after the latest collection that read it
         self._collections = 0
         self._heap_read = -1  # the collections done when the heap was last read
+        self._heap_at = 0  # the collection to read the heap's figures around
+        self._spread = 0xACE1  # xorshift state: which collections those are
         self._gc_step = 0  # the step of the latest collection
         self.steps = 0
         self.overruns = 0
@@ -163,7 +166,7 @@ class App:
         # the two have their own bounds, and one must not hide in the other's
         self.worst_us = 0
         self.worst_gc_us = 0  # longest collection (housekeeping())
-        self.long_gcs = 0  # collections longer than GC_LONG_PERIODS periods
+        self.long_gcs = 0  # collecting periods longer than GC_LONG_PERIODS periods
         self._gc_late = -1  # periods a due collection has waited (-1: none due)
         self.slow_steps = 0  # periods whose work outlasted the period (collections aside)
         self.started = False
@@ -714,8 +717,6 @@ class App:
         took = ticks.diff(self.board.ticks_us(), t0)
         if took > self.worst_gc_us:
             self.worst_gc_us = took
-        if took > GC_LONG_PERIODS * self.period:
-            self.long_gcs += 1
         return took
 
     def _read_heap(self, before):
@@ -733,17 +734,24 @@ class App:
     def _heap_figures(self):
         """gc.mem_alloc walks the whole allocation table, more than a sweep does: read
         beside every collection, the two made its period 7 ms longer on the ESP32-S3 by the
-        cost model. So they are read around one collection in HEAP_STATS_EVERY, each in a
-        period of its own: the one before (heap_hw), and the second after (heap_live: the
-        first handles the radio events that queued during the collection)."""
+        cost model. So they are read around the loop's first collection and then one in
+        HEAP_STATS_MIN to HEAP_STATS_MIN + HEAP_STATS_SPREAD - 1, pseudo-random (a heap
+        that peaks in step with a fixed stride would never be seen), each in a period of
+        its own: the one before (heap_hw), and the second after (heap_live: the first
+        handles the radio events that queued during the collection)."""
         n = self._collections
         if self._heap_read == n:
             return
-        if n % HEAP_STATS_EVERY == 0 and self.steps - self._gc_step >= 2:
+        if n == self._heap_at and self.steps - self._gc_step >= 2:
             self._heap_read = n
             self._read_heap(False)
-        elif n % HEAP_STATS_EVERY == HEAP_STATS_EVERY - 1 and \
-                self.steps % GC_EVERY == GC_EVERY - 1:
+            x = self._spread  # xorshift16 (7, 9, 8)
+            x ^= (x << 7) & 0xFFFF
+            x ^= x >> 9
+            x ^= (x << 8) & 0xFFFF
+            self._spread = x
+            self._heap_at = n + HEAP_STATS_MIN + x % HEAP_STATS_SPREAD
+        elif n == self._heap_at - 1 and self.steps % GC_EVERY == GC_EVERY - 1:
             self._heap_read = n
             self._read_heap(True)
 
@@ -759,7 +767,8 @@ class App:
         self._read_heap(True)
         self.housekeeping()
         self._read_heap(False)
-        self._heap_read = self._collections
+        self._heap_read = -1
+        self._heap_at = self._collections + 1  # the loop's first
         nxt = board.ticks_us()
         try:
             while (until is None or self.steps < until) and not self.repl_requested:
@@ -791,7 +800,10 @@ class App:
                         self._heap_figures()
                     if self.steps % HEALTH_EVERY == 0:
                         self._health()
-                    took = ticks.diff(board.ticks_us(), now) - collected
+                    took = ticks.diff(board.ticks_us(), now)  # all of this period's work
+                    if collected and took > GC_LONG_PERIODS * self.period:
+                        self.long_gcs += 1
+                    took -= collected
                     if took > self.worst_us:
                         self.worst_us = took
                     if took > self.period:

@@ -182,19 +182,20 @@ def test_a_slow_collection_is_the_collections_worst_not_a_slow_step():
         assert app.worst_gc_us >= 25000 and app.worst_us < 25000
         assert app.slow_steps == 0  # a collection's pause is not a slow step
         assert app.long_gcs == 0  # not over three periods
-        SlowGc.took = 35000  # counted: the one run() starts with, and step 200's
+        SlowGc.took = 35000  # step 200's: counted (the one run() starts with is no period)
         app.run(until=201)
     finally:
         app_module.gc = real
-    assert app.long_gcs == 2 and app.worst_gc_us >= 35000
+    assert app.long_gcs == 1 and app.worst_gc_us >= 35000
     assert app.slow_steps == 0, app.slow_steps
 
 
 def test_the_heap_figures_are_read_beside_one_collection_in_ten_never_with_one():
     """gc.mem_alloc walks the whole allocation table: twice beside every collection, it
-    made each collection's period 7 ms longer on the ESP32-S3 by the cost model."""
+    made each collection's period 7 ms longer on the ESP32-S3 by the cost model. Read
+    around the loop's first collection, then one in 5 to 14, never at a fixed stride."""
     import core.app as app_module
-    from core.app import GC_EVERY, HEAP_STATS_EVERY
+    from core.app import GC_EVERY, HEAP_STATS_MIN, HEAP_STATS_SPREAD
 
     b = FakeBoard(fresh("heapstats"))
     b.record = False
@@ -215,17 +216,19 @@ def test_the_heap_figures_are_read_beside_one_collection_in_ten_never_with_one()
 
     app_module.gc = CountingGc()
     try:
-        app.run(until=2 * HEAP_STATS_EVERY * GC_EVERY + 5)
+        app.run(until=60 * GC_EVERY + 5)
     finally:
         app_module.gc = real
     assert marks[:3] == [(1, "read"), (1, "gc"), (1, "read")], marks  # run(): before the loop
     gcs = [n for n, k in marks[3:] if k == "gc"]
     reads = [n for n, k in marks[3:] if k == "read"]
-    assert len(gcs) == 2 * HEAP_STATS_EVERY and not set(gcs) & set(reads), marks
-    # the period before a collection and the second after, once in HEAP_STATS_EVERY
-    a, b = reads[0] + 1, reads[2] + 1
-    assert reads == [a - 1, a + 2, b - 1, b + 2] and a in gcs, marks
-    assert b - a == HEAP_STATS_EVERY * GC_EVERY, marks
+    assert len(gcs) == 60 and not set(gcs) & set(reads), marks
+    around = reads[0::2]  # the period before a collection, then the second after it
+    assert [r + 3 for r in around] == reads[1::2] and all(r + 1 in gcs for r in around)
+    assert around[0] + 1 == gcs[0], (around, gcs)
+    strides = [(b2 - a2) // GC_EVERY for a2, b2 in zip(around, around[1:])]
+    assert all(HEAP_STATS_MIN <= k < HEAP_STATS_MIN + HEAP_STATS_SPREAD for k in strides)
+    assert len(set(strides)) > 1 and 4 <= len(around) <= 12, strides
     last = max(i for i, m in enumerate(marks) if m[1] == "read") + 1  # what it returned
     assert app.heap_live == app.heap_peak == 40000 + last
     assert app.heap_hw == 40000 + last - 2  # the read before that collection
@@ -246,6 +249,38 @@ def test_a_slow_step_that_also_collects_is_a_slow_step():
     app.run(until=101)
     assert app.worst_us >= 25000 and app.worst_gc_us < 25000
     assert app.slow_steps == 1  # the collection cannot hide the step's own lateness
+
+
+def test_a_collecting_period_too_long_in_all_is_counted_though_neither_part_is():
+    """REVIEW helper-25 F4: 8 ms of work and a 25 ms collection are a 33 ms period,
+    neither a slow step nor a long collection on its own."""
+    import core.app as app_module
+
+    b = FakeBoard(fresh("longperiod"))
+    app = App(b, cfg(mode="button"))
+    app.run(until=99)
+    real_gc, real_motor = app_module.gc, b.motor
+
+    class SlowGc:
+        def collect(self):
+            b.t += 25000
+            real_gc.collect()
+
+        def mem_alloc(self):
+            return 0
+
+    def slow_motor(duty):
+        b.t += 8000
+        b.motor = real_motor
+        real_motor(duty)
+
+    app_module.gc, b.motor = SlowGc(), slow_motor
+    try:
+        app.run(until=100)
+    finally:
+        app_module.gc = real_gc
+    assert app.slow_steps == 0 and app.worst_gc_us < 30000
+    assert app.long_gcs == 1
 
 
 def test_a_sleep_that_wakes_early_runs_no_step_before_the_period():
