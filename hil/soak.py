@@ -128,7 +128,8 @@ def judge(res: RunResult, hours: float | None = None) -> tuple[list[str], dict]:
     if len(health) < 2:
         fails.append(f"only {len(health)} HEALTH records")
     else:
-        growth = health[-1]["heap_live"] - health[0]["heap_live"]
+        # the largest, not the last: a heap that grows and shrinks back is no flat heap
+        growth = max(x["heap_live"] for x in health) - health[0]["heap_live"]
         if growth > HEAP_GROWTH_MAX:
             fails.append(f"live heap grew {growth} B")
     if faults:

@@ -139,3 +139,11 @@ def test_host_cpu_left_out_beyond_4_us_a_step_fails(tmp_path: Path) -> None:
     assert any("left out" in f for f in fails)
     fails = _judge(tmp_path, _soak_log(_BOOT), ("EMU host stalls left out: 50000, 3300 ms",))
     assert not any("left out" in f for f in fails), fails
+
+
+def test_a_heap_that_grows_and_shrinks_back_fails(tmp_path: Path) -> None:
+    """REVIEW helper-26: only the last HEALTH record was compared with the first."""
+    lines = _soak_log(_BOOT)
+    mid = len(_BOOT) + 12
+    lines[mid] = lines[mid].replace("heap_live=40512", "heap_live=70512")
+    assert any("grew 30000" in f for f in _judge(tmp_path, lines))

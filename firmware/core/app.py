@@ -742,7 +742,9 @@ class App:
         n = self._collections
         if self._heap_read == n:
             return
-        if n == self._heap_at and self.steps - self._gc_step >= 2:
+        # >=: a collection that waited 98 periods for the flash has the next one due at
+        # once, and its second period after never comes (REVIEW helper-26)
+        if n >= self._heap_at and self.steps - self._gc_step >= 2:
             self._heap_read = n
             self._read_heap(False)
             x = self._spread  # xorshift16 (7, 9, 8)

@@ -234,6 +234,43 @@ def test_the_heap_figures_are_read_beside_one_collection_in_ten_never_with_one()
     assert app.heap_hw == 40000 + last - 2  # the read before that collection
 
 
+def test_a_reading_the_next_collection_overtook_is_made_after_it():
+    """REVIEW helper-26: a collection chosen for a reading that waited 98 periods for the
+    flash has the next one due at once; its second period after never came, and with it
+    every later reading (the heap's figures frozen for the rest of the run)."""
+    import core.app as app_module
+
+    b = FakeBoard(fresh("heapovertaken"))
+    b.record = False
+    app = App(b, cfg(mode="button"))
+    app.run(until=1)
+    real = app_module.gc
+    reads = []
+
+    class CountingGc:
+        def collect(self):
+            real.collect()
+
+        def mem_alloc(self):
+            reads.append(app.steps)
+            return 40000
+
+    step = app.step
+
+    def overtaking_step(now):
+        if app.steps == 150:  # the collection chosen, and overtaken before its reading
+            app._heap_at = app._collections - 1
+        step(now)
+
+    app.step = overtaking_step
+    app_module.gc = CountingGc()
+    try:
+        app.run(until=2000)
+    finally:
+        app_module.gc = real
+    assert len([r for r in reads if r > 150]) >= 2, reads
+
+
 def test_a_slow_step_that_also_collects_is_a_slow_step():
     b = FakeBoard(fresh("slowstepgc"))
     app = App(b, cfg(mode="button"))
