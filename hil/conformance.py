@@ -100,6 +100,11 @@ def run(tests: list[str] | None = None, out: Path = ROOT / "build" / "conformanc
     todo = [n for n in names if n not in NOT_RUN]
     got, detail, log = _drive(todo, script, tree, out)
     crashed = [n for n in todo if n not in got]
+    # upstream's waits are in real time (wait_for_event: a few seconds): on a machine
+    # loaded to both cores an event has come too late once (ble_gap_advertise), so a test
+    # that failed on such a wait runs once more; a fault of the emulated stack fails again
+    crashed += [n for n in todo if got.get(n) == "fail"
+                and any("Timeout waiting for" in ln for ln in detail.get(n, []))]
     if crashed:  # an instance died (the driver stops there): those once more, alone
         got2, detail2, log2 = _drive(crashed, script, tree, out)
         got.update(got2)
@@ -147,7 +152,7 @@ def table(results: list[Result]) -> str:
         why = r.why if r.ok else f"expected {r.want}, got {r.got}"
         why = why or "passes with the upstream .exp"
         if r.rerun:
-            why += " (run a second time: an instance crashed in the first)"
+            why += " (run a second time: an instance crashed or timed out in the first)"
         rows.append(f"| `{r.test}` | {r.got} | {why} |")
     return "\n".join(rows)
 
