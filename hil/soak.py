@@ -36,7 +36,7 @@ from host import eventlog, train
 from host.datasets import OPEN
 from host.flash import build_image, install_emulated
 
-HEAP_GROWTH_MAX = 1024  # bytes of live heap the last HEALTH may hold over the first
+HEAP_GROWTH_MAX = 1024  # bytes of live heap any HEALTH record may hold over the first
 GC_PERIODS_MAX = 3  # a collecting period may last this many control periods (the firmware
 # counts those that take longer in all, work and collection: core/app.py GC_LONG_PERIODS) ...
 GC_LONG_SHARE_MAX = 0.001  # ... in all but this share of its collections
@@ -53,7 +53,7 @@ STALLS_PER_STEP_MAX = 0.1  # stall-guard gaps allowed per control step: the host
 # come about one in 30 steps here; a firmware path past the guard would recur in every step,
 # frame or load-cell conversion (0.5 a step or more) ...
 LEFT_OUT_US_PER_STEP_MAX = 4.0  # ... and host CPU they left out, per step: the host's is
-# 2.0 to 2.3 us here; a 37 us native call every 20th step (2 ms on the device) made 4.7
+# 1.8 to 2.4 us here; a 37 us native call every 20th step (2 ms on the device) made 3.1 to 4.7
 # (REVIEW helper-25), one of 305 us 16.6
 BUSY_CPUS = 0.25  # other work beside the soak, in CPUs kept busy: the machine was shared
 
