@@ -156,7 +156,6 @@ class App:
         self.heap_hw = 0  # allocated (live and garbage) just before one (the same)
         self.heap_live = 0  # live data after the latest collection that read it
         self._collections = 0
-        self._heap_read = -1  # the collections done when the heap was last read
         self._heap_at = 0  # the collection to read the heap's figures around
         self._spread = 0xACE1  # xorshift state: which collections those are
         self._gc_step = 0  # the step of the latest collection
@@ -740,12 +739,9 @@ class App:
         its own: the one before (heap_hw), and the second after (heap_live: the first
         handles the radio events that queued during the collection)."""
         n = self._collections
-        if self._heap_read == n:
-            return
         # >=: a collection that waited 98 periods for the flash has the next one due at
         # once, and its second period after never comes (REVIEW helper-26)
         if n >= self._heap_at and self.steps - self._gc_step >= 2:
-            self._heap_read = n
             self._read_heap(False)
             x = self._spread  # xorshift16 (7, 9, 8)
             x ^= (x << 7) & 0xFFFF
@@ -754,7 +750,8 @@ class App:
             self._spread = x
             self._heap_at = n + HEAP_STATS_MIN + x % HEAP_STATS_SPREAD
         elif n == self._heap_at - 1 and self.steps % GC_EVERY == GC_EVERY - 1:
-            self._heap_read = n
+            # once: the collection is due at the next period, and this runs in none of
+            # the periods it may wait for the flash
             self._read_heap(True)
 
     def run(self, until=None):
@@ -769,7 +766,6 @@ class App:
         self._read_heap(True)
         self.housekeeping()
         self._read_heap(False)
-        self._heap_read = -1
         self._heap_at = self._collections + 1  # the loop's first
         nxt = board.ticks_us()
         try:
